@@ -1,0 +1,6 @@
+"""``python -m geoworld_cli`` (also what ``torchrun -m geoworld_cli`` runs)."""
+
+from geoworld_cli.cli.app import main
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,59 @@
+"""The ``geoworld`` command: a Typer app with one thin function per stage.
+
+Exit codes: 0 success (or up to date), 1 a stage failed, 2 a user mistake (bad option, config,
+input file), 3 the run is busy (another process holds its lock), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from geoworld_cli import __version__
+from geoworld_cli.cli import (
+    dataset,
+    demo,
+    evaluate,
+    extract,
+    landscape,
+    plan,
+    status,
+    synth,
+    train,
+)
+
+app = typer.Typer(
+    name="geoworld",
+    help="GeoWorld: hyperbolic world models, trained and planned with from the shell. Stages "
+    "read and write artifacts in a run directory (--run DIR), so each resumes on its own.",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"geoworld {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """GeoWorld command-line toolkit."""
+
+
+for module in (synth, dataset, extract, train, plan, evaluate, landscape, status, demo):
+    module.register(app)
+
+
+def main() -> None:
+    app(prog_name="geoworld")
+
+
+if __name__ == "__main__":
+    main()

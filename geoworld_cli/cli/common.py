@@ -1,0 +1,108 @@
+"""Shared CLI pieces: the standard options, error handling, JSON output, the console.
+
+Only typer and rich are imported here, so that ``geoworld --help`` stays fast; commands import
+the library (and so torch) inside their bodies.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: Human output (tables, summaries) goes to stdout; progress and errors go to stderr.
+console = Console()
+err_console = Console(stderr=True)
+
+RunOpt = Annotated[
+    Path,
+    typer.Option(
+        "--run",
+        envvar="GEOWORLD_RUN",
+        help="Run directory that holds this stage's artifacts (env GEOWORLD_RUN).",
+        show_default=True,
+    ),
+]
+FromOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--from",
+        help="Read inputs (e.g. the extract) from this other run instead of --run.",
+    ),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config",
+        help="TOML recipe; this stage reads its own table (e.g. [sft]). Options given on the "
+        "command line override it.",
+        exists=False,
+    ),
+]
+ForceOpt = Annotated[
+    bool, typer.Option("--force", help="Rerun the stage even if it is up to date.")
+]
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="Print the result as JSON on stdout (for scripts).")
+]
+
+DEFAULT_RUN = Path("runs/default")
+
+
+def handle_errors(fn: F) -> F:
+    """Turn user errors into a one-line message and exit code 2 (3 for a busy run).
+
+    A stage that crashed exits 1 with its error (the manifest keeps the traceback). Other
+    exceptions are bugs and keep their traceback.
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from geoworld_cli.errors import GeoWorldError, StageFailed
+
+        try:
+            return fn(*args, **kwargs)
+        except GeoWorldError as e:
+            err_console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
+            raise typer.Exit(e.exit_code) from None
+        except StageFailed as e:
+            err_console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
+            raise typer.Exit(StageFailed.exit_code) from None
+        except KeyboardInterrupt:
+            err_console.print("[yellow]interrupted[/]; rerun the same command to resume")
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def print_json(obj: Any) -> None:
+    """Write ``obj`` as JSON to stdout (no rich markup, no wrapping)."""
+    from geoworld_cli.run.fingerprint import to_jsonable
+
+    sys.stdout.write(json.dumps(to_jsonable(obj), indent=2, sort_keys=True, default=str) + "\n")
+    sys.stdout.flush()
+
+
+def open_run(run: Path, from_run: Path | None = None, create: bool = True):
+    """The RunDir for ``--run`` (created if needed) with ``--from`` as its source."""
+    from geoworld_cli.run import RunDir
+
+    source = RunDir(from_run, create=False) if from_run is not None else None
+    return RunDir(run, source=source, create=create)
+
+
+def report_skip(outcome: Any, as_json: bool) -> None:
+    """Say that a stage was up to date (human mode only)."""
+    if outcome.skipped and not as_json:
+        err_console.print(
+            f"[green]{outcome.key}[/] is up to date (same config and inputs); "
+            "use --force to rerun it"
+        )

@@ -1,0 +1,64 @@
+"""``geoworld status``: what each stage of a run did, what is stale, what failed."""
+
+from __future__ import annotations
+
+import typer
+from rich.table import Table
+
+from geoworld_cli.cli.common import DEFAULT_RUN, JsonOpt, RunOpt, console, handle_errors, print_json
+
+
+def register(app: typer.Typer) -> None:
+    app.command("status")(status)
+
+
+@handle_errors
+def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
+    """Show every stage of a run: status, when it ran, how long, config hash, up to date/stale."""
+    from geoworld_cli.errors import RunError
+    from geoworld_cli.run.rundir import STAGES, RunDir
+
+    if not run.is_dir():
+        raise RunError(f"run directory {run} does not exist (pass --run DIR or set GEOWORLD_RUN)")
+    rd = RunDir(run, create=False)
+    records = rd.read_manifest()["stages"]
+    order = {s: i for i, s in enumerate(STAGES)}
+    keys = sorted(records, key=lambda k: (order.get(k.split(".")[0], 99), k))
+    rows = []
+    for key in keys:
+        rec = records[key]
+        state, detail = rd.stage_state(key)
+        rows.append(
+            {
+                "stage": key,
+                "status": rec.get("status"),
+                "state": state,
+                "detail": detail,
+                "started_at": rec.get("started_at"),
+                "duration_s": rec.get("duration_s"),
+                "config_hash": rec.get("config_hash"),
+                "version": rec.get("version"),
+            }
+        )
+    if as_json:
+        print_json({"run": str(run), "stages": rows})
+        return
+    if not rows:
+        console.print(f"run [bold]{run}[/]: no stage has run yet")
+        return
+    table = Table(title=f"run {run}")
+    for col in ("stage", "state", "started", "duration", "config", "detail"):
+        table.add_column(col)
+    colours = {"up to date": "green", "stale": "yellow", "failed": "red", "running": "cyan"}
+    for r in rows:
+        colour = colours.get(r["state"], "magenta")
+        dur = f"{r['duration_s']:.1f} s" if isinstance(r["duration_s"], int | float) else "-"
+        table.add_row(
+            r["stage"],
+            f"[{colour}]{r['state']}[/]",
+            r["started_at"] or "-",
+            dur,
+            r["config_hash"] or "-",
+            r["detail"][:80],
+        )
+    console.print(table)

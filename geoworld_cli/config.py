@@ -1,0 +1,139 @@
+"""Typed stage configs: dataclasses, TOML recipes, CLI overrides, validation with clear errors.
+
+A recipe is a TOML file with one table per stage (``[extract]``, ``[sft]``, ...). A stage reads
+its own table; values given on the command line override it. Unknown keys and values of the
+wrong type are :class:`~geoworld_cli.errors.ConfigError`, naming the file, the key, the value
+and what was expected. Each config's ``validate()`` checks ranges after types are right.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from geoworld_cli.errors import ConfigError
+
+C = TypeVar("C")
+
+
+def load_recipe(path: str | Path | None) -> dict[str, Any]:
+    """Parse a TOML recipe; ``None`` gives an empty recipe."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML: {e}") from e
+
+
+def recipe_section(recipe: dict[str, Any], stage: str, source: str) -> dict[str, Any]:
+    """The table of ``stage`` in a recipe (empty if absent). Top-level scalars are an error."""
+    stray = [k for k, v in recipe.items() if not isinstance(v, dict)]
+    if stray:
+        raise ConfigError(
+            f"{source}: key '{stray[0]}' is outside any table; put stage options under "
+            f"a table such as [{stage}]"
+        )
+    section = recipe.get(stage, {})
+    return dict(section)
+
+
+def build_config(
+    cls: type[C],
+    values: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None,
+    source: str = "config",
+    section: str | None = None,
+) -> C:
+    """Build ``cls`` from recipe ``values`` updated by non-None ``overrides``; validate it.
+
+    ``source`` and ``section`` only shape error messages (e.g. ``pipelines/demo.toml [sft]``).
+    """
+    where = f"{source} [{section}]" if section else source
+    hints = typing.get_type_hints(cls)
+    allowed = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    merged: dict[str, Any] = {}
+    for key, value in (values or {}).items():
+        name = key.replace("-", "_")
+        if name not in allowed:
+            raise ConfigError(
+                f"{where}: unknown key '{key}'; allowed keys: {', '.join(sorted(allowed))}"
+            )
+        merged[name] = coerce(value, hints[name], f"{where} key '{key}'")
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        if key not in allowed:  # a programming error in a CLI command, not a user error
+            raise TypeError(f"{cls.__name__} has no field {key!r}")
+        merged[key] = coerce(value, hints[key], f"option --{key.replace('_', '-')}")
+    cfg = cls(**merged)
+    validate = getattr(cfg, "validate", None)
+    if validate is not None:
+        validate()
+    return cfg
+
+
+def coerce(value: Any, tp: Any, what: str) -> Any:
+    """Check/convert ``value`` to type ``tp`` (int, float, bool, str, Path, Literal, list, tuple,
+    Optional); raise ConfigError naming ``what`` otherwise."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return coerce(value, arg, what)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{what}: got {value!r}")
+    if origin is Literal:
+        if value not in args:
+            choices = ", ".join(repr(a) for a in args)
+            raise ConfigError(f"{what}: got {value!r}, expected one of {choices}")
+        return value
+    if origin in (list, tuple):
+        if isinstance(value, str | bytes) or not isinstance(value, list | tuple):
+            raise ConfigError(f"{what}: got {value!r}, expected a list")
+        inner = args[0] if args else Any
+        items = [coerce(v, inner, what) for v in value]
+        return tuple(items) if origin is tuple else items
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{what}: got {value!r}, expected true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{what}: got {value!r}, expected an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{what}: got {value!r}, expected a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{what}: got {value!r}, expected a string")
+        return value
+    if tp is Path:
+        if not isinstance(value, str | Path):
+            raise ConfigError(f"{what}: got {value!r}, expected a path")
+        return Path(value)
+    return value
+
+
+def check(condition: bool, key: str, value: Any, expected: str) -> None:
+    """Range check helper for ``validate()``: ``check(x > 0, "lr", x, "a positive number")``."""
+    if not condition:
+        raise ConfigError(f"invalid {key} = {value!r}: expected {expected}")

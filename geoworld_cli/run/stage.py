@@ -1,0 +1,130 @@
+"""Run one stage under the run's contract: lock, skip-if-up-to-date, manifest, failure record.
+
+Every ``run_<stage>`` function calls :func:`execute_stage` with its resolved config, the input
+paths it reads, and a body that does the work. The body writes its artifacts atomically into
+``ctx.out`` and returns a JSON-able result summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from geoworld_cli import __version__
+from geoworld_cli.errors import GeoWorldError, StageFailed
+from geoworld_cli.run.atomic import atomic_write_json
+from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+from geoworld_cli.run.rundir import RunDir, now_iso
+
+
+@dataclass
+class StageContext:
+    """What a stage body gets: the run, its output folder, its config, and its record key."""
+
+    run: RunDir
+    key: str
+    out: Path
+    cfg: Any
+    previous: dict[str, Any] | None = None  # the manifest record before this execution
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class StageOutcome:
+    key: str
+    skipped: bool
+    result: dict[str, Any]
+    record: dict[str, Any]
+
+
+def inputs_fingerprints(inputs: dict[str, Path]) -> dict[str, dict[str, str]]:
+    return {
+        name: {"path": str(p), "fingerprint": path_fingerprint(p)} for name, p in inputs.items()
+    }
+
+
+def execute_stage(
+    run: RunDir,
+    key: str,
+    cfg: Any,
+    inputs: dict[str, Path],
+    body: Callable[[StageContext], dict[str, Any]],
+    force: bool = False,
+    out_dir: str | None = None,
+) -> StageOutcome:
+    """Execute ``body`` as stage ``key`` of ``run`` unless it is up to date.
+
+    ``out_dir`` is the folder the stage owns inside the run (defaults to ``key``). A stage is up
+    to date when its last execution finished, with the same config hash, the same input
+    fingerprints, and its output folder unchanged since. Raises ``RunBusyError`` if another
+    process runs the same key, ``GeoWorldError`` for user mistakes (the record says failed), and
+    ``StageFailed`` (chained to the original exception) for anything else.
+    """
+    out = run.stage_dir(out_dir or key)
+    with run.stage_lock(key):
+        chash = config_hash(cfg)
+        fps = inputs_fingerprints(inputs)
+        prev = run.record(key)
+        if (
+            not force
+            and prev is not None
+            and prev.get("status") == "done"
+            and prev.get("config_hash") == chash
+            and prev.get("inputs") == fps
+            and prev.get("outputs_fingerprint") == path_fingerprint(out)
+        ):
+            return StageOutcome(key, True, prev.get("result", {}), prev)
+
+        resolved = to_jsonable(cfg) if dataclasses.is_dataclass(cfg) else cfg
+        atomic_write_json(run.path("config", f"{key}.json"), resolved)
+        started = time.time()
+        run.update_record(
+            key,
+            status="running",
+            started_at=now_iso(),
+            ended_at=None,
+            duration_s=None,
+            config_hash=chash,
+            config=resolved,
+            inputs=fps,
+            version=__version__,
+            error=None,
+        )
+        ctx = StageContext(run=run, key=key, out=out, cfg=cfg, previous=prev)
+        try:
+            result = body(ctx)
+        except BaseException as e:
+            is_user = isinstance(e, GeoWorldError)
+            run.update_record(
+                key,
+                status="failed",
+                ended_at=now_iso(),
+                duration_s=round(time.time() - started, 3),
+                error=f"{type(e).__name__}: {e}" if not is_user else str(e),
+                traceback=None if is_user else traceback.format_exc(limit=8),
+            )
+            if is_user or isinstance(e, KeyboardInterrupt | SystemExit):
+                raise
+            raise StageFailed(f"stage '{key}' failed: {type(e).__name__}: {e}") from e
+        result = to_jsonable(result or {})
+        rec = run.update_record(
+            key,
+            status="done",
+            ended_at=now_iso(),
+            duration_s=round(time.time() - started, 3),
+            outputs=sorted(
+                p.relative_to(run.root).as_posix()
+                for p in out.rglob("*")
+                if p.is_file() and not p.name.startswith(".")
+            ),
+            out_dir=out.relative_to(run.root).as_posix(),
+            outputs_fingerprint=path_fingerprint(out),
+            result=result,
+            traceback=None,
+        )
+        return StageOutcome(key, False, result, rec)

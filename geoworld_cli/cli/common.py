@@ -71,10 +71,14 @@ def handle_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except GeoWorldError as e:
-            err_console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
+            err_console.print(
+                f"[bold red]error:[/] {e}", markup=True, highlight=False, soft_wrap=True
+            )
             raise typer.Exit(e.exit_code) from None
         except StageFailed as e:
-            err_console.print(f"[bold red]error:[/] {e}", markup=True, highlight=False)
+            err_console.print(
+                f"[bold red]error:[/] {e}", markup=True, highlight=False, soft_wrap=True
+            )
             raise typer.Exit(StageFailed.exit_code) from None
         except KeyboardInterrupt:
             err_console.print("[yellow]interrupted[/]; rerun the same command to resume")

@@ -1,1 +1,1 @@
-"""evaluation."""
+"""Evaluation: planning metrics (``metrics.py``) and result tables (``report.py``)."""

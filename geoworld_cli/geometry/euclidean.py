@@ -11,12 +11,16 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from geoworld_cli.errors import ConfigError
+
 
 class Euclidean(nn.Module):
+    """Flat space: ``dist`` is mean |x - y| ("l1", the V-JEPA 2 energy) or |x - y|_2 ("l2")."""
+
     def __init__(self, distance: Literal["l1", "l2"] = "l1"):
         super().__init__()
         if distance not in ("l1", "l2"):
-            raise ValueError(f"distance must be 'l1' or 'l2', got {distance!r}")
+            raise ConfigError(f"distance: expected 'l1' or 'l2', got {distance!r}")
         self.distance = distance
         self.learnable = False
         self.name = "euclidean"
@@ -59,7 +63,7 @@ class Euclidean(nn.Module):
         if self.distance == "l1":
             return diff.abs().mean(-1)
         sq = (diff * diff).sum(-1)
-        zero = sq == 0
+        zero = sq == 0  # sqrt'(0) is infinite: keep the gradient at x == y finite (0)
         return torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
@@ -69,4 +73,13 @@ class Euclidean(nn.Module):
         return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
 
     def dist0(self, x: Tensor) -> Tensor:
+        """(..., D) -> (...): distance to the origin."""
         return self.dist(x, torch.zeros_like(x))
+
+    def dist_tangent(self, u: Tensor, v: Tensor) -> Tensor:
+        """Same as :meth:`dist` (tangent vectors are points in flat space)."""
+        return self.dist(u, v)
+
+    def lambda_x(self, x: Tensor) -> Tensor:
+        """Conformal factor of flat space: ones of shape (..., 1)."""
+        return torch.ones_like(x[..., :1])

@@ -7,15 +7,23 @@ log-space curvature that :meth:`PoincareBall.clamp_` keeps in [c_min, c_max] *in
 each optimiser step (a clamp inside forward would zero its gradient).
 
 All maps work over the last dimension and broadcast over the leading ones. Computation runs
-in float32 or float64 with autocast disabled: half-precision inputs are upcast to float32.
+in float32 or float64 with autocast disabled: half-precision inputs are upcast to float32, and
+two inputs of different float dtypes are promoted to the wider one.
+
+``expmap0`` is the pure map; the projection head calls :meth:`PoincareBall.clip_tangent` first
+so that raw encoder features (|f| ~ 30) do not all land on the float32 boundary sphere.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
+
+from geoworld_cli.errors import ConfigError
 
 _MIN_NORM = 1e-15
 _BALL_EPS = {torch.float32: 4e-3, torch.float64: 1e-5}
@@ -25,23 +33,43 @@ def _upcast(x: Tensor) -> Tensor:
     return x if x.dtype in (torch.float32, torch.float64) else x.float()
 
 
+def _upcast_pair(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    x, y = _upcast(x), _upcast(y)
+    if x.dtype != y.dtype:
+        x, y = x.double(), y.double()
+    return x, y
+
+
 def _norm(x: Tensor) -> Tensor:
     return x.norm(dim=-1, keepdim=True).clamp_min(_MIN_NORM)
 
 
-def _no_autocast():
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    return torch.autocast(device_type=device, enabled=False)
+def _safe_sqrt(sq: Tensor) -> Tensor:
+    """sqrt with value and gradient 0 at exactly 0 (sqrt'(0) is infinite, 0·inf = NaN)."""
+    zero = sq == 0
+    return torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
+
+
+@contextmanager
+def _no_autocast() -> Iterator[None]:
+    """Disable CPU and CUDA autocast: hyperbolic maths never runs in half precision."""
+    with torch.autocast(device_type="cpu", enabled=False):
+        if torch.cuda.is_available():
+            with torch.autocast(device_type="cuda", enabled=False):
+                yield
+        else:
+            yield
 
 
 class PoincareBall(nn.Module):
     """Poincaré ball with curvature -c.
 
     Args:
-        c: initial curvature magnitude (> 0).
-        learnable: make ``log_c`` an ``nn.Parameter`` (exclude it from weight decay).
+        c: initial curvature magnitude (c_min <= c <= c_max).
+        learnable: make ``log_c`` an ``nn.Parameter`` (exclude it from weight decay, and call
+            :meth:`clamp_` after every optimiser step).
         c_min, c_max: the range :meth:`clamp_` keeps c in.
-        clip_r: tangent vectors are clipped to sqrt(c)·|v| <= clip_r before ``expmap0``
+        clip_r: :meth:`clip_tangent` scales tangent vectors to sqrt(c)·|v| <= clip_r
             (tanh(3) = 0.995, inside the float32 margin).
     """
 
@@ -54,19 +82,25 @@ class PoincareBall(nn.Module):
         clip_r: float = 3.0,
     ):
         super().__init__()
-        if not (c > 0 and 0 < c_min <= c <= c_max):
-            raise ValueError(f"need 0 < c_min <= c <= c_max, got c={c}, [{c_min}, {c_max}]")
+        if not (0 < c_min <= c <= c_max) or not math.isfinite(c_max):
+            raise ConfigError(
+                f"curvature: need 0 < c_min <= c <= c_max (finite), "
+                f"got c={c}, c_min={c_min}, c_max={c_max}"
+            )
+        if not clip_r > 0:
+            raise ConfigError(f"clip_r: expected a positive number, got {clip_r}")
         log_c = torch.tensor(math.log(c), dtype=torch.float32)
         if learnable:
             self.log_c = nn.Parameter(log_c)
         else:
             self.register_buffer("log_c", log_c)
         self.learnable = learnable
-        self.c_min, self.c_max, self.clip_r = c_min, c_max, clip_r
+        self.c_min, self.c_max, self.clip_r = float(c_min), float(c_max), float(clip_r)
         self.name = "poincare"
 
     def extra_repr(self) -> str:
-        return f"c={self.c.item():.4g}, learnable={self.learnable}, range=[{self.c_min}, {self.c_max}]"
+        c = self.c.item()
+        return f"c={c:.4g}, learnable={self.learnable}, range=[{self.c_min}, {self.c_max}]"
 
     @property
     def c(self) -> Tensor:
@@ -75,18 +109,19 @@ class PoincareBall(nn.Module):
 
     @torch.no_grad()
     def clamp_(self) -> None:
-        """Keep c in [c_min, c_max]; call after every optimiser step."""
+        """Keep c in [c_min, c_max] by clamping ``log_c`` in place; call after each step."""
         self.log_c.clamp_(math.log(self.c_min), math.log(self.c_max))
 
-    def _sqrt_c(self, like: Tensor) -> Tensor:
-        return self.c.to(like.dtype).sqrt()
+    def _c(self, like: Tensor) -> Tensor:
+        # exp in the working dtype, so float64 callers get c to float64 accuracy from log_c.
+        return self.log_c.to(device=like.device, dtype=like.dtype).exp()
 
     # ------------------------------------------------------------------ maps
     def project(self, x: Tensor) -> Tensor:
-        """Pull points back inside the ball: |x| <= (1 - eps)/sqrt(c)."""
+        """Pull points back inside the ball: |x| <= (1 - eps)/sqrt(c). (..., D) -> (..., D)."""
         with _no_autocast():
             x = _upcast(x)
-            maxnorm = (1 - _BALL_EPS[x.dtype]) / self._sqrt_c(x)
+            maxnorm = (1 - _BALL_EPS[x.dtype]) / self._c(x).sqrt()
             norm = _norm(x)
             return torch.where(norm > maxnorm, x / norm * maxnorm, x)
 
@@ -94,32 +129,35 @@ class PoincareBall(nn.Module):
         """Scale tangent vectors so that sqrt(c)·|v| <= clip_r (no-op below it)."""
         with _no_autocast():
             v = _upcast(v)
-            sc = self._sqrt_c(v)
+            sc = self._c(v).sqrt()
             scale = (self.clip_r / (sc * v.norm(dim=-1, keepdim=True) + 1e-5)).clamp(max=1.0)
             return v * scale
 
     def expmap0(self, v: Tensor) -> Tensor:
-        """Exponential map at the origin: tanh(sqrt(c)|v|)·v/(sqrt(c)|v|). (..., D) -> (..., D)."""
+        """Exponential map at the origin: tanh(sqrt(c)|v|)·v/(sqrt(c)|v|). (..., D) -> (..., D).
+
+        With this (Ganea / geoopt) convention dist(0, expmap0(v)) = 2|v|.
+        """
         with _no_autocast():
             v = _upcast(v)
-            sc = self._sqrt_c(v)
+            sc = self._c(v).sqrt()
             n = _norm(v)
             return self.project(torch.tanh(sc * n) * v / (sc * n))
 
     def logmap0(self, y: Tensor) -> Tensor:
-        """Logarithmic map at the origin (inverse of :meth:`expmap0`)."""
+        """Logarithmic map at the origin (inverse of :meth:`expmap0`). (..., D) -> (..., D)."""
         with _no_autocast():
             y = _upcast(y)
-            sc = self._sqrt_c(y)
+            sc = self._c(y).sqrt()
             n = _norm(y)
             z = (sc * n).clamp(max=1 - _BALL_EPS[y.dtype])
             return torch.atanh(z) * y / (sc * n)
 
     def mobius_add(self, x: Tensor, y: Tensor) -> Tensor:
-        """Möbius addition x ⊕ y (broadcasting)."""
+        """Möbius addition x ⊕ y over the last dim (broadcasting), projected into the ball."""
         with _no_autocast():
-            x, y = _upcast(x), _upcast(y)
-            c = self.c.to(x.dtype)
+            x, y = _upcast_pair(x, y)
+            c = self._c(x)
             xy = (x * y).sum(-1, keepdim=True)
             x2 = (x * x).sum(-1, keepdim=True)
             y2 = (y * y).sum(-1, keepdim=True)
@@ -128,15 +166,17 @@ class PoincareBall(nn.Module):
             return self.project(num / den)
 
     def lambda_x(self, x: Tensor) -> Tensor:
-        """Conformal factor 2/(1 - c|x|²), shape (..., 1)."""
-        c = self.c.to(x.dtype)
-        return 2 / (1 - c * (x * x).sum(-1, keepdim=True)).clamp_min(_MIN_NORM)
+        """Conformal factor λ_x = 2/(1 - c|x|²), shape (..., 1)."""
+        with _no_autocast():
+            x = _upcast(x)
+            c = self._c(x)
+            return 2 / (1 - c * (x * x).sum(-1, keepdim=True)).clamp_min(_MIN_NORM)
 
     def expmap(self, x: Tensor, u: Tensor) -> Tensor:
         """Exponential map at x: x ⊕ tanh(sqrt(c)·λ_x|u|/2)·u/(sqrt(c)|u|)."""
         with _no_autocast():
-            x, u = _upcast(x), _upcast(u)
-            sc = self._sqrt_c(x)
+            x, u = _upcast_pair(x, u)
+            sc = self._c(x).sqrt()
             n = _norm(u)
             second = torch.tanh(sc * self.lambda_x(x) * n / 2) * u / (sc * n)
             return self.mobius_add(x, second)
@@ -144,7 +184,7 @@ class PoincareBall(nn.Module):
     def logmap(self, x: Tensor, y: Tensor) -> Tensor:
         """Logarithmic map at x: (d(x, y)/λ_x)·w/|w| with w = (-x) ⊕ y (stable magnitude)."""
         with _no_autocast():
-            x, y = _upcast(x), _upcast(y)
+            x, y = _upcast_pair(x, y)
             w = self.mobius_add(-x, y)
             d = self.dist(x, y).unsqueeze(-1)
             return d / self.lambda_x(x) * w / _norm(w)
@@ -154,26 +194,27 @@ class PoincareBall(nn.Module):
         """Geodesic distance over the last dim (broadcasting): (..., D), (..., D) -> (...).
 
         (2/sqrt(c))·asinh(sqrt(c)|x - y| / sqrt((1 - c|x|²)(1 - c|y|²))): value and gradient are
-        0 and finite at x == y (the gradient of |x - y| is taken as 0 there).
+        0 and finite at x == y.
         """
         with _no_autocast():
-            x, y = _upcast(x), _upcast(y)
-            c = self.c.to(x.dtype)
+            x, y = _upcast_pair(x, y)
+            c = self._c(x)
             sc = c.sqrt()
             diff = x - y
-            sq = (diff * diff).sum(-1)
-            # sqrt'(0) is infinite; route exact zeros through a safe branch so grads stay finite.
-            zero = sq == 0
-            num = torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
+            num = _safe_sqrt((diff * diff).sum(-1))
             cx = (1 - c * (x * x).sum(-1)).clamp_min(_MIN_NORM)
             cy = (1 - c * (y * y).sum(-1)).clamp_min(_MIN_NORM)
             return 2 / sc * torch.asinh(sc * num / (cx * cy).sqrt())
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
-        """Pairwise distances (..., n, D), (..., m, D) -> (..., n, m), never materialising n·m·D."""
+        """Pairwise distances (..., n, D), (..., m, D) -> (..., n, m), never materialising n·m·D.
+
+        The Euclidean numerator comes from ``torch.cdist`` in direct (not matmul) mode, which is
+        exact for close pairs; the denominator is an outer product of conformal terms.
+        """
         with _no_autocast():
-            x, y = _upcast(x), _upcast(y)
-            c = self.c.to(x.dtype)
+            x, y = _upcast_pair(x, y)
+            c = self._c(x)
             sc = c.sqrt()
             num = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
             cx = (1 - c * (x * x).sum(-1)).clamp_min(_MIN_NORM)
@@ -182,9 +223,25 @@ class PoincareBall(nn.Module):
             return 2 / sc * torch.asinh(sc * num / den)
 
     def dist0(self, x: Tensor) -> Tensor:
-        """Distance to the origin: (2/sqrt(c))·artanh(sqrt(c)|x|)."""
+        """Distance to the origin, (2/sqrt(c))·artanh(sqrt(c)|x|): (..., D) -> (...)."""
         with _no_autocast():
             x = _upcast(x)
-            sc = self._sqrt_c(x)
-            z = (sc * x.norm(dim=-1)).clamp(max=1 - _BALL_EPS[x.dtype])
+            sc = self._c(x).sqrt()
+            z = (sc * _safe_sqrt((x * x).sum(-1))).clamp(max=1 - _BALL_EPS[x.dtype])
             return 2 / sc * torch.atanh(z)
+
+    def dist_tangent(self, u: Tensor, v: Tensor) -> Tensor:
+        """d(expmap0 u, expmap0 v) computed from the tangent vectors, never touching the boundary.
+
+        (2/sqrt(c))·asinh(|sinh a·cosh b·û - cosh a·sinh b·v̂|) with a = sqrt(c)|u|,
+        b = sqrt(c)|v| (notes §3.3). Valid for a + b <~ 80 in float32 (cosh overflow); unlike
+        :meth:`dist` on projected points it stays exact past the float32 radius limit.
+        (..., D), (..., D) -> (...).
+        """
+        with _no_autocast():
+            u, v = _upcast_pair(u, v)
+            sc = self._c(u).sqrt()
+            nu, nv = _norm(u), _norm(v)
+            a, b = sc * nu, sc * nv
+            w = torch.sinh(a) * torch.cosh(b) * (u / nu) - torch.cosh(a) * torch.sinh(b) * (v / nv)
+            return 2 / sc * torch.asinh(_safe_sqrt((w * w).sum(-1)))

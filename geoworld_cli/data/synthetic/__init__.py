@@ -1,1 +1,25 @@
-"""data/synthetic."""
+"""The procedural world and ``geoworld synth``: synthetic video datasets in the CrossTask or
+COIN layout, with the true transition function (``world.json``) and true states
+(``states.json``) for oracle planners.
+
+Modules: ``presets`` (config, presets, difficulty), ``world`` (state semantics, the
+:class:`World` API), ``grammar`` (hierarchical branching task grammars), ``render`` (numpy
+renderer), ``encode`` (H.264 MP4), ``procedural`` / ``stand_in`` (dataset plans), ``writer``
+(layout files), ``pipeline`` (:func:`run_synth`), ``difficulty`` (ambiguity, oracle vs.
+retrieval).
+"""
+
+from geoworld_cli.data.synthetic.difficulty import difficulty_report
+from geoworld_cli.data.synthetic.pipeline import SynthResult, run_synth
+from geoworld_cli.data.synthetic.presets import PRESETS, SynthConfig, make_config
+from geoworld_cli.data.synthetic.world import World
+
+__all__ = [
+    "PRESETS",
+    "SynthConfig",
+    "SynthResult",
+    "World",
+    "difficulty_report",
+    "make_config",
+    "run_synth",
+]

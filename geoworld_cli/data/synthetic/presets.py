@@ -1,0 +1,212 @@
+"""Configuration of ``geoworld synth``: the :class:`SynthConfig` dataclass, presets, difficulty.
+
+Presets (a preset fills every option; options given in a recipe or on the command line override
+it). Sizes are square frames in pixels, durations seconds:
+
+========== ===== ===== ====== ===== ==== ===== =========== ==========================
+preset     tasks steps videos slots fps  size  step s      gap s
+========== ===== ===== ====== ===== ==== ===== =========== ==========================
+test       3     4     8      4     6    56    0.6-1.0     0.2-0.5
+demo       6     6     30     6     8    64    0.75-1.5    0.25-0.75
+benchmark  12    8     100    6     10   96    0.75-1.5    0.25-0.75
+========== ===== ===== ====== ===== ==== ===== =========== ==========================
+
+``steps`` is the *expected* number of steps of a video (``--steps-per-task``): the grammar adds
+sub-procedures until the expected expansion length reaches it, so videos of one task have about
+steps-1 .. steps+2 steps. ``videos`` is per task; 30 % of each task's videos are test videos.
+
+Difficulty (``--difficulty``) sets the nuisance and the grammar mix (:data:`DIFFICULTIES`):
+
+================== ====== ====== ====== ============================================
+parameter          easy   medium hard   meaning
+================== ====== ====== ====== ============================================
+jitter             0      1      2      camera shake amplitude, pixels per 64 px
+distractors        0      2      4      small moving objects that are not state
+occluder_prob      0      0.5    1      chance that an occluding band sweeps by
+occluder_alpha     0      0.5    0.8    its opacity
+palette_jitter     0.03   0.06   0.10   per-video RGB shift of every colour
+texture            0.02   0.05   0.08   background texture amplitude
+brightness         0.03   0.08   0.12   per-video lighting change (fraction)
+initial_variation  no     yes    yes    per-video random shapes/colours/fill/lift of
+                                        the objects present at the start
+hide_weight        0.5    1      2      weight of sub-procedures whose effects are
+                                        later overwritten, covered or removed
+branch_weight      0.5    1      1.5    weight of alternative / reorderable steps
+share              0.5    0.6    0.7    chance to reuse a step another task uses
+clutter            0      0.5    0.7    chance that a slot the procedure never needs
+                                        empty holds a random object (per video)
+================== ====== ====== ====== ============================================
+
+With the default (``demo``, ``medium``) the start and goal frames do not determine the steps:
+``difficulty.py`` measures it (ambiguous (start, goal) state pairs; oracle vs. true-state
+retrieval success rate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from geoworld_cli.config import build_config, check
+from geoworld_cli.errors import ConfigError
+
+Layout = Literal["crosstask", "coin"]
+PresetName = Literal["test", "demo", "benchmark"]
+DifficultyName = Literal["easy", "medium", "hard"]
+
+#: Keys that do not change the dataset (left out of its config hash).
+NON_CONTENT_KEYS = ("out", "workers")
+#: Frame sizes whose videos decord 0.6 opens but cannot batch-decode (``get_batch`` fails with
+#: "DECORDArrayCopyFromTo: The size must exactly match"); measured over every even size 16..256.
+DECORD_BAD_SIZES = (16, 24, 48, 72)
+
+
+@dataclass(frozen=True)
+class DifficultyParams:
+    """Nuisance and grammar-mix parameters of one difficulty level (see module table)."""
+
+    jitter: float
+    distractors: int
+    occluder_prob: float
+    occluder_alpha: float
+    palette_jitter: float
+    texture: float
+    brightness: float
+    initial_variation: bool
+    hide_weight: float
+    branch_weight: float
+    share: float
+    clutter: float
+    p_optional: float = 0.5
+
+
+DIFFICULTIES: dict[str, DifficultyParams] = {
+    "easy": DifficultyParams(0.0, 0, 0.0, 0.0, 0.03, 0.02, 0.03, False, 0.5, 0.5, 0.5, 0.0),
+    "medium": DifficultyParams(1.0, 2, 0.5, 0.5, 0.06, 0.05, 0.08, True, 1.0, 1.0, 0.6, 0.5),
+    "hard": DifficultyParams(2.0, 4, 1.0, 0.8, 0.10, 0.08, 0.12, True, 2.0, 1.5, 0.7, 0.7),
+}
+
+
+@dataclass
+class SynthConfig:
+    """Everything that defines a synthetic dataset (``geoworld synth`` options).
+
+    Procedural mode uses tasks .. gap_seconds; ``from_annotations`` switches to stand-in mode
+    (real tasks, steps and relative timing from CrossTask / COIN annotation files, times
+    multiplied by ``time_scale``; ``max_videos`` renders a subset, round-robin over tasks).
+    """
+
+    out: Path | None = None
+    layout: Layout = "crosstask"
+    preset: PresetName = "demo"
+    tasks: int = 6
+    steps_per_task: int = 6
+    videos_per_task: int = 30
+    slots: int = 6
+    fps: int = 8
+    size: int = 64
+    seed: int = 0
+    difficulty: DifficultyName = "medium"
+    test_fraction: float = 0.3
+    step_seconds: tuple[float, float] = (0.75, 1.5)
+    gap_seconds: tuple[float, float] = (0.25, 0.75)
+    crf: int = 20
+    workers: int = 1
+    from_annotations: Path | None = None
+    time_scale: float = 0.1
+    max_videos: int | None = None
+
+    def validate(self) -> None:
+        if self.out is None:
+            raise ConfigError("missing out: pass --out DIR (the dataset folder to write)")
+        check(1 <= self.tasks <= 99, "tasks", self.tasks, "an integer in 1..99")
+        check(1 <= self.steps_per_task <= 30, "steps_per_task", self.steps_per_task, "1..30")
+        check(1 <= self.videos_per_task <= 9999, "videos_per_task", self.videos_per_task, "1..9999")
+        check(2 <= self.slots <= 9, "slots", self.slots, "an integer in 2..9")
+        check(1 <= self.fps <= 60, "fps", self.fps, "an integer in 1..60")
+        check(
+            16 <= self.size <= 512 and self.size % 2 == 0,
+            "size",
+            self.size,
+            "an even number of pixels in 16..512 (H.264 yuv420p needs even sizes)",
+        )
+        check(
+            self.size not in DECORD_BAD_SIZES,
+            "size",
+            self.size,
+            f"a size other than {DECORD_BAD_SIZES} (decord 0.6 cannot batch-decode those widths)",
+        )
+        check(0.0 <= self.test_fraction < 1.0, "test_fraction", self.test_fraction, "in [0, 1)")
+        for key in ("step_seconds", "gap_seconds"):
+            lo, hi = getattr(self, key)
+            check(0 < lo <= hi <= 60, key, (lo, hi), "two durations 0 < min <= max <= 60 s")
+        lo = self.step_seconds[0]
+        check(lo * self.fps >= 2, "step_seconds", self.step_seconds, "steps of >= 2 frames")
+        check(0 <= self.crf <= 51, "crf", self.crf, "an x264 CRF in 0..51")
+        check(0 <= self.workers <= 64, "workers", self.workers, "0 (one per CPU) .. 64")
+        check(0 < self.time_scale <= 10, "time_scale", self.time_scale, "in (0, 10]")
+        check(
+            self.max_videos is None or self.max_videos >= 1,
+            "max_videos",
+            self.max_videos,
+            "a positive number of videos",
+        )
+
+    @property
+    def difficulty_params(self) -> DifficultyParams:
+        return DIFFICULTIES[self.difficulty]
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "test": {
+        "tasks": 3,
+        "steps_per_task": 4,
+        "videos_per_task": 8,
+        "slots": 4,
+        "fps": 6,
+        "size": 56,
+        "step_seconds": (0.6, 1.0),
+        "gap_seconds": (0.2, 0.5),
+    },
+    "demo": {
+        "tasks": 6,
+        "steps_per_task": 6,
+        "videos_per_task": 30,
+        "slots": 6,
+        "fps": 8,
+        "size": 64,
+        "step_seconds": (0.75, 1.5),
+        "gap_seconds": (0.25, 0.75),
+    },
+    "benchmark": {
+        "tasks": 12,
+        "steps_per_task": 8,
+        "videos_per_task": 100,
+        "slots": 6,
+        "fps": 10,
+        "size": 96,
+        "step_seconds": (0.75, 1.5),
+        "gap_seconds": (0.25, 0.75),
+    },
+}
+
+
+def make_config(
+    values: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None,
+    source: str = "config",
+) -> SynthConfig:
+    """A validated :class:`SynthConfig`: preset < recipe ``values`` < non-None ``overrides``.
+
+    The preset is ``overrides["preset"]``, else ``values["preset"]``, else ``demo``.
+    """
+    values = dict(values or {})
+    overrides = dict(overrides or {})
+    preset = overrides.get("preset") or values.get("preset") or "demo"
+    if preset not in PRESETS:
+        raise ConfigError(
+            f"preset: got {preset!r}, expected one of {', '.join(repr(p) for p in PRESETS)}"
+        )
+    merged = {**PRESETS[preset], **values, "preset": preset}
+    return build_config(SynthConfig, merged, overrides, source=source, section="synth")

@@ -42,7 +42,7 @@ ConfigOpt = Annotated[
     Path | None,
     typer.Option(
         "--config",
-        help="TOML recipe; this stage reads its own table (e.g. [sft]). Options given on the "
+        help="TOML recipe; this stage reads its own table (e.g. \\[sft]). Options given on the "
         "command line override it.",
         exists=False,
     ),

@@ -1,0 +1,103 @@
+"""The ``evaluate`` stage: gather plans of one or more runs into ``RUN/eval/results.{md,json}``.
+
+The stage lives in the FIRST run given; its inputs are every gathered plan folder, so it is
+skipped while none of them (and the config) changed, and ``geoworld status`` reports it stale
+when a plan is rerun.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from geoworld_cli.config import check
+from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
+from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
+
+STAGE_KEY = "evaluate"
+OUT_DIR = "eval"
+
+
+@dataclass
+class EvaluateConfig:
+    """Options of ``geoworld evaluate``.
+
+    miou: which mIoU convention (benchmarks.md §3.3); "sequence" is the intended definition.
+    batch_size: episodes per mini-batch, in test-set order, for the batch-dependent mIoU
+        conventions: required by "batch", optional for "cumulative" (sets then reset per
+        batch; without it they accumulate over the whole test set), meaningless otherwise.
+    macc: "micro" per-step accuracy (the default) or "macro_precision" (P3IV's "mAcc").
+    """
+
+    miou: Literal["sequence", "batch", "cumulative", "bitwise"] = "sequence"
+    batch_size: int | None = None
+    macc: Literal["micro", "macro_precision"] = "micro"
+
+    def validate(self) -> None:
+        if self.batch_size is not None:
+            check(self.batch_size >= 1, "batch_size", self.batch_size, "a positive integer")
+            if self.miou not in ("batch", "cumulative"):
+                raise ConfigError(
+                    f"batch_size = {self.batch_size} only applies to miou = 'batch' or "
+                    f"'cumulative' (got miou = {self.miou!r})"
+                )
+        elif self.miou == "batch":
+            raise ConfigError("miou = 'batch' needs batch_size (e.g. --batch-size 256, as in PDPP)")
+
+
+@dataclass
+class EvaluateResult:
+    skipped: bool
+    out_dir: Path
+    markdown_path: Path
+    json_path: Path
+    report: dict[str, Any]  # the content of results.json
+    markdown: str
+
+
+def plan_inputs(runs: list[RunDir]) -> dict[str, Path]:
+    """Every completed plan folder of ``runs``, keyed "<run path>:<stage key>"."""
+    return {f"{ps.run.root}:{ps.key}": ps.folder for run in runs for ps in find_plan_sets(run)}
+
+
+def run_evaluate(runs: list[RunDir], cfg: EvaluateConfig, force: bool = False) -> EvaluateResult:
+    """Evaluate every completed plan stage of ``runs``; write into ``runs[0]/eval/``."""
+    if not runs:
+        raise RunError("evaluate needs at least one --run")
+    roots = [r.root.resolve() for r in runs]
+    if len(set(roots)) != len(roots):
+        raise RunError("the same run was given twice: " + ", ".join(str(r.root) for r in runs))
+    inputs = plan_inputs(runs)
+    if not inputs:
+        names = ", ".join(str(r.root) for r in runs)
+        raise RunError(f"no completed plan stage in {names}; run `geoworld plan` first")
+    target = runs[0]
+
+    def body(ctx) -> dict[str, Any]:
+        report = build_report(runs, miou=cfg.miou, batch_size=cfg.batch_size, macc=cfg.macc)
+        atomic_write_json(ctx.out / "results.json", report)
+        atomic_write_text(ctx.out / "results.md", render_markdown(report))
+        return {
+            "rows": [row["label"] for row in report["rows"]],
+            "horizons": report["horizons"],
+            "miou_mode": cfg.miou,
+            "macc_mode": cfg.macc,
+            "results_md": str(ctx.out / "results.md"),
+            "results_json": str(ctx.out / "results.json"),
+        }
+
+    outcome = execute_stage(target, STAGE_KEY, cfg, inputs, body, force=force, out_dir=OUT_DIR)
+    out = target.path(OUT_DIR)
+    md_path, json_path = out / "results.md", out / "results.json"
+    report = json.loads(json_path.read_text())
+    return EvaluateResult(
+        skipped=outcome.skipped,
+        out_dir=out,
+        markdown_path=md_path,
+        json_path=json_path,
+        report=report,
+        markdown=md_path.read_text(),
+    )

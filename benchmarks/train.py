@@ -1,0 +1,164 @@
+"""Training-step throughput of the world-model presets, against this machine's matmul rate.
+
+Prints one JSON object on stdout (no assertions on time). Run:
+
+    .venv/bin/python benchmarks/train.py [--presets tiny,small,base] [--batch 8] [--steps 8]
+        [--feature-dim 1024] [--actions 105] [--iters 10] [--device cpu] [--threads N]
+
+One training step = ``sft_loss`` (online + EMA projection, teacher forcing, 2-step rollout,
+InfoNCE terms) + backward + AdamW (``fused=True``) + ``clamp_`` + ``update_target`` on a batch
+of ``batch`` episodes × ``steps`` steps (``steps + 1`` random observation features each).
+
+- ``samples_per_s``: episodes per second (``transitions_per_s`` = episodes × steps).
+- ``flops_per_step``: forward + backward FLOPs of one step counted by
+  ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and attention; element-wise ops and
+  the optimiser are not counted), so ``achieved_flops_per_s`` is a lower bound on work done.
+- ``matmul``: the float32 FLOP/s of a square matmul (n = 2048 on CPU, 8192 on CUDA) measured in
+  the same run; ``ratio_to_matmul`` = achieved / matmul is the figure of merit.
+- ``peak_rss_mib``: the peak resident memory of a fresh process that ran only that preset
+  (each preset runs in its own subprocess); on CUDA also ``peak_cuda_mib`` (allocator peak).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def matmul_flops(device: torch.device, repeats: int = 5) -> dict:
+    """Best-of-``repeats`` float32 FLOP/s of an n×n @ n×n matmul (2n³ FLOPs)."""
+    n = 8192 if device.type == "cuda" else 2048
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=gen).to(device)
+    b = torch.randn(n, n, generator=gen).to(device)
+    a @ b
+    _sync(device)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return {"n": n, "dtype": "float32", "seconds": best, "flops_per_s": 2 * n**3 / best}
+
+
+def bench_preset(args: argparse.Namespace, preset: str) -> dict:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from geoworld_cli.models import WorldModel, count_parameters, preset_config
+    from geoworld_cli.training.losses import Batch, sft_loss
+
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    cfg = preset_config(
+        preset, feature_dim=args.feature_dim, num_actions=args.actions, max_steps=args.steps
+    )
+    model = WorldModel(cfg).to(device)
+    opt = torch.optim.AdamW(model.param_groups(0.04), lr=1e-4, fused=True)
+    gen = torch.Generator().manual_seed(1)
+    feats = torch.randn(args.batch, args.steps + 1, args.feature_dim, generator=gen)
+    acts = torch.randint(0, args.actions, (args.batch, args.steps), generator=gen)
+    batch = Batch(feats.to(device), acts.to(device))
+
+    def step() -> None:
+        loss, _ = sft_loss(model, batch, 0.5)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        model.clamp_()
+        model.update_target()
+
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = sft_loss(model, batch, 0.5)
+        loss.backward()
+    flops = counter.get_total_flops()
+    opt.zero_grad(set_to_none=True)
+    for _ in range(args.warmup):
+        step()
+    _sync(device)
+    times = []
+    for _ in range(args.iters):
+        t0 = time.perf_counter()
+        step()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    sec = statistics.median(times)
+    out = {
+        "preset": preset,
+        "parameters": count_parameters(cfg),
+        "depth": cfg.depth,
+        "width": cfg.width,
+        "state_dim": cfg.state_dim,
+        "batch": args.batch,
+        "steps": args.steps,
+        "ms_per_step": 1000 * sec,
+        "ms_per_step_min": 1000 * min(times),
+        "samples_per_s": args.batch / sec,
+        "transitions_per_s": args.batch * args.steps / sec,
+        "flops_per_step": flops,
+        "achieved_flops_per_s": flops / sec,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    if device.type == "cuda":
+        out["peak_cuda_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", default="tiny,small,base", help="comma-separated presets")
+    ap.add_argument("--batch", type=int, default=8, help="episodes per batch")
+    ap.add_argument("--steps", type=int, default=8, help="steps per episode (L)")
+    ap.add_argument("--feature-dim", type=int, default=1024, help="encoder feature dim D")
+    ap.add_argument("--actions", type=int, default=105, help="number of step labels K")
+    ap.add_argument("--warmup", type=int, default=3, help="untimed steps")
+    ap.add_argument("--iters", type=int, default=10, help="timed steps (median reported)")
+    ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.child:  # one preset in a fresh process, so its peak RSS is its own
+        print(json.dumps(bench_preset(args, args.child)))
+        return
+    device = torch.device(args.device)
+    matmul = matmul_flops(device)
+    presets = []
+    for name in args.presets.split(","):
+        cmd = [sys.executable, __file__, "--child", name] + [
+            a for a in sys.argv[1:] if not a.startswith("--presets") and a != args.presets
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise SystemExit(f"preset {name} failed:\n{proc.stderr}")
+        res = json.loads(proc.stdout.strip().splitlines()[-1])
+        res["ratio_to_matmul"] = res["achieved_flops_per_s"] / matmul["flops_per_s"]
+        presets.append(res)
+    name = str(device) if device.type != "cuda" else f"cuda ({torch.cuda.get_device_name()})"
+    result = {
+        "torch": torch.__version__,
+        "device": name,
+        "threads": torch.get_num_threads(),
+        "machine": platform.machine(),
+        "matmul": matmul,
+        "presets": presets,
+    }
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""World-model checkpoints: safetensors (never pickle) with the ModelConfig as metadata.
+
+Metadata keys: ``format`` = "geoworld-world-model", ``format_version``, ``model_config`` (the
+JSON of :meth:`ModelConfig.to_dict`). Every tensor of the state dict is stored, including the
+EMA target projection and log c, so a reload predicts and plans exactly like the saved model.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.models.config import ModelConfig
+from geoworld_cli.models.world_model import WorldModel
+from geoworld_cli.run.atomic import atomic_path
+
+FORMAT = "geoworld-world-model"
+FORMAT_VERSION = "1"
+
+
+def save_world_model(model: WorldModel, path: str | Path) -> Path:
+    """Write ``model`` to ``path`` atomically (a reader never sees a half-written file)."""
+    path = Path(path)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model_config": json.dumps(model.config.to_dict(), sort_keys=True),
+    }
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+    return path
+
+
+def read_model_config(path: str | Path) -> ModelConfig:
+    """The ModelConfig stored in a checkpoint (reads the header only)."""
+    return _read(Path(path), header_only=True)[0]
+
+
+def load_world_model(path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
+    """Rebuild the saved WorldModel on ``map_location``.
+
+    Raises RunError when the file is missing, is not a safetensors world-model checkpoint, or
+    its tensors do not match the shapes its config implies; ConfigError when the stored config
+    is invalid.
+    """
+    path = Path(path)
+    config, tensors = _read(path, header_only=False)
+    with torch.device("meta"):
+        expected = WorldModel(config).state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise RunError(
+            f"{path}: checkpoint does not match its model config: "
+            f"missing tensors {missing[:3]}, unexpected tensors {extra[:3]}"
+        )
+    for key, ref in expected.items():
+        if tuple(tensors[key].shape) != tuple(ref.shape):
+            raise RunError(
+                f"{path}: tensor '{key}' has shape {tuple(tensors[key].shape)}, but the model "
+                f"config implies {tuple(ref.shape)}"
+            )
+    model = WorldModel(config).to(tensors["projection.linear.weight"].dtype)
+    model.load_state_dict(tensors, strict=True)
+    return model.to(map_location)
+
+
+def count_parameters(config: ModelConfig, trainable_only: bool = True) -> int:
+    """Number of parameters of ``WorldModel(config)``, built on the meta device (no memory).
+
+    ``trainable_only`` leaves out the EMA target projection (a copy, updated without grad).
+    """
+    with torch.device("meta"):
+        model = WorldModel(config)
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
+
+
+def _read(path: Path, header_only: bool) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
+    if not path.is_file():
+        raise RunError(f"{path}: model checkpoint not found")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {} if header_only else {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise RunError(f"{path}: not a safetensors checkpoint ({e})") from e
+    if meta.get("format") != FORMAT or "model_config" not in meta:
+        raise RunError(
+            f"{path}: safetensors file without GeoWorld model metadata "
+            f"(expected format '{FORMAT}' and a 'model_config' entry)"
+        )
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise RunError(
+            f"{path}: checkpoint format version {meta.get('format_version')!r}, "
+            f"this version reads {FORMAT_VERSION!r}"
+        )
+    try:
+        values = json.loads(meta["model_config"])
+    except json.JSONDecodeError as e:
+        raise RunError(f"{path}: model_config metadata is not valid JSON ({e})") from e
+    try:
+        config = ModelConfig.from_dict(values, source=f"{path} model_config")
+        config.validate(complete=True)
+    except ConfigError as e:
+        raise ConfigError(str(e) if str(path) in str(e) else f"{path}: {e}") from e
+    return config, tensors

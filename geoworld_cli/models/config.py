@@ -1,0 +1,167 @@
+"""The world-model configuration: presets, validation, JSON round trip.
+
+A :class:`ModelConfig` names everything needed to rebuild a :class:`~geoworld_cli.models.
+world_model.WorldModel` (it travels as JSON in the safetensors metadata of a checkpoint).
+Size fields left at 0 (``state_dim``, ``depth``, ``width``, ``heads``) are filled from the
+preset, so ``ModelConfig(preset="small")`` is the small model and ``ModelConfig(preset="small",
+depth=6)`` is the small model with six blocks.
+
+``feature_dim``, ``num_actions`` and ``action_dim`` come from the data: ``validate()`` accepts
+them at 0 (not known yet, e.g. while a recipe is parsed); ``validate(complete=True)`` — called
+by ``WorldModel`` — requires ``feature_dim > 0`` and an action space (``num_actions > 0`` for
+discrete step labels, else ``action_dim > 0`` for continuous actions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from geoworld_cli.config import build_config, check
+from geoworld_cli.errors import ConfigError
+
+PresetName = Literal["tiny", "small", "base", "paper"]
+
+# state_dim, depth, width, heads. "paper" is the V-JEPA 2-AC predictor size (24 × 1024, 16 heads;
+# ~300M parameters with the projection, see shared/notes/vjepa2.md §1.1).
+PRESETS: dict[str, dict[str, int]] = {
+    "tiny": {"state_dim": 64, "depth": 2, "width": 128, "heads": 4},
+    "small": {"state_dim": 128, "depth": 4, "width": 256, "heads": 8},
+    "base": {"state_dim": 256, "depth": 8, "width": 512, "heads": 8},
+    "paper": {"state_dim": 1024, "depth": 24, "width": 1024, "heads": 16},
+}
+
+
+@dataclass
+class ModelConfig:
+    """Projection + predictor + geometry hyper-parameters.
+
+    Attributes:
+        preset: size preset; zero size fields are filled from it.
+        geometry: ``"hyperbolic"`` (Poincaré ball, geodesic energy) or ``"euclidean"``
+            (V-JEPA 2 baseline: same pipeline without the ball, mean-L1 energy).
+        feature_dim: frozen-encoder feature dimension D_enc (0 = not known yet).
+        num_actions: number of discrete step labels K (0 = continuous actions).
+        action_dim: continuous action dimension A (only when ``num_actions == 0``).
+        state_dim: latent state dimension S (projection output).
+        depth, width, heads, mlp_ratio: predictor transformer size.
+        max_steps: longest sequence, in steps, the predictor accepts (learned positions).
+        positional: ``"learned"`` table of ``max_steps`` rows or fixed ``"sinusoidal"``.
+        curvature: initial c of the ball (curvature -c).
+        learn_curvature: make log c trainable (clamped to [c_min, c_max] after each step).
+        c_min, c_max: curvature range.
+        clip_r: tangent clip, sqrt(c)·|v| <= clip_r before ``expmap0``.
+        head: ``"geodesic"`` — ŝ_{t+1} = expmap(s_t, v), a geodesic step from the current
+            state; ``"expmap0"`` — ŝ_{t+1} = expmap0(v), an absolute prediction.
+        dropout: dropout in attention and residual branches (training only).
+        ema_decay: decay of the EMA target projection (1.0 freezes the targets).
+    """
+
+    preset: PresetName = "tiny"
+    geometry: Literal["hyperbolic", "euclidean"] = "hyperbolic"
+    feature_dim: int = 0
+    num_actions: int = 0
+    action_dim: int = 0
+    state_dim: int = 0
+    depth: int = 0
+    width: int = 0
+    heads: int = 0
+    mlp_ratio: float = 4.0
+    max_steps: int = 16
+    positional: Literal["learned", "sinusoidal"] = "learned"
+    curvature: float = 1.0
+    learn_curvature: bool = True
+    c_min: float = 0.1
+    c_max: float = 10.0
+    clip_r: float = 3.0
+    head: Literal["geodesic", "expmap0"] = "geodesic"
+    dropout: float = 0.0
+    ema_decay: float = 0.99
+
+    def __post_init__(self) -> None:
+        sizes = PRESETS.get(self.preset)
+        if sizes is None:
+            raise ConfigError(
+                f"invalid preset = {self.preset!r}: expected one of {', '.join(PRESETS)}"
+            )
+        for key, value in sizes.items():
+            if getattr(self, key) == 0:
+                setattr(self, key, value)
+
+    @property
+    def discrete(self) -> bool:
+        """True for step labels (an embedding), False for continuous actions (a linear map)."""
+        return self.num_actions > 0
+
+    def validate(self, complete: bool = False) -> None:
+        """Range checks (ConfigError naming the key). ``complete`` also requires the data dims."""
+        check(
+            self.geometry in ("hyperbolic", "euclidean"),
+            "geometry",
+            self.geometry,
+            "'hyperbolic' or 'euclidean'",
+        )
+        for key in ("feature_dim", "num_actions", "action_dim"):
+            value = getattr(self, key)
+            check(isinstance(value, int) and value >= 0, key, value, "an integer >= 0")
+        for key in ("state_dim", "depth", "width", "heads", "max_steps"):
+            value = getattr(self, key)
+            check(isinstance(value, int) and value >= 1, key, value, "an integer >= 1")
+        check(
+            self.width % self.heads == 0, "heads", self.heads, f"a divisor of width = {self.width}"
+        )
+        check(self.mlp_ratio > 0, "mlp_ratio", self.mlp_ratio, "a positive number")
+        check(
+            0 < self.c_min <= self.c_max < float("inf"),
+            "c_min",
+            self.c_min,
+            f"0 < c_min <= c_max (c_max = {self.c_max})",
+        )
+        check(
+            self.c_min <= self.curvature <= self.c_max,
+            "curvature",
+            self.curvature,
+            f"a number in [c_min, c_max] = [{self.c_min}, {self.c_max}]",
+        )
+        check(self.clip_r > 0, "clip_r", self.clip_r, "a positive number")
+        check(self.head in ("geodesic", "expmap0"), "head", self.head, "'geodesic' or 'expmap0'")
+        check(0 <= self.dropout < 1, "dropout", self.dropout, "a number in [0, 1)")
+        check(0 <= self.ema_decay <= 1, "ema_decay", self.ema_decay, "a number in [0, 1]")
+        if self.num_actions > 0 and self.action_dim > 0:
+            raise ConfigError(
+                f"invalid action_dim = {self.action_dim}: expected 0 with discrete actions "
+                f"(num_actions = {self.num_actions}); set one of the two"
+            )
+        if complete:
+            check(
+                self.feature_dim > 0,
+                "feature_dim",
+                self.feature_dim,
+                "a positive integer (the encoder feature dimension)",
+            )
+            check(
+                self.num_actions > 0 or self.action_dim > 0,
+                "num_actions",
+                self.num_actions,
+                "> 0 (discrete step labels) or action_dim > 0 (continuous actions)",
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict of every field (sizes resolved)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "model config") -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys or wrong types are a ConfigError."""
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: expected a JSON object, got {type(values).__name__}")
+        return build_config(cls, values, source=source)
+
+
+def preset_config(name: str, **overrides: Any) -> ModelConfig:
+    """The ``name`` preset with ``overrides`` applied (keyword = field), validated."""
+    if name not in PRESETS:
+        raise ConfigError(f"invalid preset = {name!r}: expected one of {', '.join(PRESETS)}")
+    values = {**PRESETS[name], **overrides, "preset": name}
+    return build_config(ModelConfig, values, source=f"preset {name!r}")

@@ -1,0 +1,146 @@
+"""The world model used by training and planning: projection + predictor + geometry.
+
+Notation: B sequences, T (or t) steps, D = ``feature_dim``, S = ``state_dim``. States are
+points of the geometry (inside the Poincaré ball, or plain vectors for Euclidean).
+
+* ``encode(features)`` (online projection, trainable) gives the predictor's inputs;
+  ``encode_target(features)`` (EMA copy, no grad) gives the regression targets, so the
+  targets cannot follow the predictions into a collapsed solution (training/losses.py adds
+  in-batch negatives on top).
+* Transition: the predictor reads tangent coordinates logmap0(s_t) and returns a head vector
+  w_t. The ``geodesic`` head treats w_t as a tangent vector at the origin, parallel-transports
+  it to s_t (P_{0→s}(w) = (λ_0/λ_s)·w) and steps along the geodesic:
+  ŝ_{t+1} = expmap(s_t, P_{0→s}(w_t)) = s_t ⊕ expmap0(w_t), a step of geodesic length
+  2|w_t| wherever s_t is (w is clipped like the projection's tangents). Euclidean:
+  ŝ_{t+1} = s_t + w_t. The ``expmap0`` head predicts ŝ_{t+1} = expmap0(clip(w_t)) directly.
+* ``energy(states, goal)`` is the geometry's distance (geodesic on the ball, mean L1 for
+  Euclidean): what CEM minimises and what the losses regress.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from geoworld_cli.geometry import make_geometry
+from geoworld_cli.models.config import ModelConfig
+from geoworld_cli.models.predictor import ACPredictor, KVCache
+from geoworld_cli.models.projection import HJEPAProjection
+
+
+class WorldModel(nn.Module):
+    """H-JEPA projection (online + EMA target) and action-conditioned predictor on one geometry.
+
+    ``forward(fn, *args, **kwargs)`` returns ``fn(self, *args, **kwargs)``: wrap the model in
+    ``DistributedDataParallel`` and call ``ddp(sft_loss, batch, lam)`` so the loss runs inside
+    DDP's forward and gradients are all-reduced.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        config.validate(complete=True)
+        self.config = config
+        kwargs = {}
+        if config.geometry == "hyperbolic":
+            kwargs = {"c_min": config.c_min, "c_max": config.c_max, "clip_r": config.clip_r}
+        self.geometry = make_geometry(
+            config.geometry, c=config.curvature, learnable=config.learn_curvature, **kwargs
+        )
+        self.projection = HJEPAProjection(config.feature_dim, config.state_dim, self.geometry)
+        self.target_projection = HJEPAProjection(
+            config.feature_dim, config.state_dim, self.geometry
+        )
+        self.target_projection.load_state_dict(self.projection.state_dict())
+        self.target_projection.requires_grad_(False)
+        self.predictor = ACPredictor(config)
+
+    def forward(self, fn, *args, **kwargs):
+        return fn(self, *args, **kwargs)
+
+    # --------------------------------------------------------------- encoding
+    def encode(self, features: Tensor) -> Tensor:
+        """(..., D) -> (..., S) states from the online (trainable) projection."""
+        return self.projection(features)
+
+    def encode_target(self, features: Tensor) -> Tensor:
+        """(..., D) -> (..., S) target states from the EMA projection (no gradient)."""
+        with torch.no_grad():
+            return self.target_projection(features)
+
+    # ------------------------------------------------------------- transition
+    def next_state(self, states: Tensor, w: Tensor) -> Tensor:
+        """Apply the head: current states (..., S) and head vectors (..., S) -> next states."""
+        g = self.geometry
+        w = g.clip_tangent(w)
+        if self.config.head == "expmap0":
+            return g.expmap0(w)
+        return g.mobius_add(states, g.expmap0(w))
+
+    def step_all(self, states: Tensor, actions: Tensor) -> Tensor:
+        """Teacher forcing: states (B, t, S) s_1..s_t, actions (B, t[, A]) -> (B, t, S), where
+        row k is ŝ_{k+1} predicted from (s_1..s_k, a_1..a_k)."""
+        w = self.predictor(self.geometry.logmap0(states), actions)
+        return self.next_state(states, w)
+
+    def rollout(self, s1: Tensor, actions: Tensor) -> Tensor:
+        """Autoregressive rollout with a KV cache. s1 (B, S), actions (B, T) long or (B, T, A)
+        -> (B, T, S) = ŝ_2..ŝ_{T+1}, each fed back as the next state token. Any B (CEM uses
+        episodes × samples); differentiable (GRL)."""
+        cache = KVCache()
+        state, out = s1, []
+        for t in range(actions.shape[1]):
+            w = self.predictor.step(self.geometry.logmap0(state), actions[:, t], cache)
+            state = self.next_state(state, w)
+            out.append(state)
+        return torch.stack(out, dim=1) if out else s1.new_zeros(s1.shape[0], 0, s1.shape[-1])
+
+    def rollout_reference(self, s1: Tensor, actions: Tensor) -> Tensor:
+        """Same result as :meth:`rollout`, recomputing the whole prefix at every step (O(T²)
+        predictor passes, the V-JEPA 2-AC way); kept for tests and the planning benchmark."""
+        states = s1[:, None]
+        for t in range(actions.shape[1]):
+            nxt = self.step_all(states, actions[:, : t + 1])[:, -1]
+            states = torch.cat([states, nxt[:, None]], dim=1)
+        return states[:, 1:]
+
+    def energy(self, states: Tensor, goal: Tensor) -> Tensor:
+        """(..., S), (..., S) broadcasting -> (...): geodesic distance (ball) or mean L1."""
+        return self.geometry.dist(states, goal)
+
+    # -------------------------------------------------------------- training
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """EMA step: target <- decay·target + (1 - decay)·online (call after each step)."""
+        decay = self.config.ema_decay
+        for t, o in zip(
+            self.target_projection.parameters(), self.projection.parameters(), strict=True
+        ):
+            t.lerp_(o.detach(), 1.0 - decay)
+
+    @torch.no_grad()
+    def clamp_(self) -> None:
+        """Keep c in [c_min, c_max] and log α <= 0; call after every optimiser step."""
+        self.geometry.clamp_()
+        self.projection.clamp_()
+        self.target_projection.clamp_()
+
+    def param_groups(self, weight_decay: float) -> list[dict]:
+        """AdamW groups: ``decay`` (weight matrices) and ``no_decay`` (biases, norms, every
+        parameter with < 2 dims — log c, log α — and the embedding tables). Trainable only."""
+        no_decay_names = {"predictor.pos_embed"}
+        if self.config.discrete:
+            no_decay_names.add("predictor.action_encoder.weight")
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            (no_decay if p.ndim < 2 or name in no_decay_names else decay).append(p)
+        return [
+            {"params": decay, "weight_decay": weight_decay, "name": "decay"},
+            {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"},
+        ]
+
+    @property
+    def curvature(self) -> float:
+        """Current c (0 for Euclidean), for logging."""
+        return float(self.geometry.c.detach())

@@ -1,0 +1,374 @@
+"""Training losses of GeoWorld: SFT (teacher forcing + 2-step rollout), GRL, anti-collapse.
+
+Notation: B episodes, L steps per episode (padded), S = state_dim, D = feature_dim, and d the
+geometry's distance (geodesic on the Poincaré ball, mean |x - y| for Euclidean; the same d is
+the planning energy). For an episode with observations x_1..x_{L+1} and actions a_1..a_L:
+
+* inputs  s_k = encode(x_k), k = 1..L (online projection, trainable),
+* targets s̄_k = encode_target(x_k), k = 2..L+1 (EMA projection, stop-gradient).
+
+SFT (V-JEPA 2-AC, shared/notes/vjepa2.md §1.5):
+
+* L_TF = mean_k d(P(s_1..s_k, a_1..a_k), s̄_{k+1}) — one block-causal pass.
+* L_rollout (auto_steps = 2): z = [ŝ_2, ŝ_3] with ŝ_2 the teacher-forced prediction (not
+  detached) and ŝ_3 = P([s_1, ŝ_2], [a_1, a_2]); L_rollout = mean(d(ŝ_2, s̄_2), d(ŝ_3, s̄_3)).
+* L_SFT = λ·L_TF + (1 - λ)·L_rollout (+ the anti-collapse terms below).
+
+GRL, over the full autoregressive rollout ŝ_2..ŝ_{T+1} of the ground-truth actions:
+
+* L_geo = Σ_{t=1..T} γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) (summed over steps, mean over episodes),
+* L_Δ over consecutive triples (p_k, p_{k+1}, p_{k+2}) of the path p = [s_1, ŝ_2, .., ŝ_{T+1}].
+  The paper writes L_Δ = [d(p_k, p_{k+2}) - d(p_k, p_{k+1}) - d(p_{k+1}, p_{k+2})]_+
+  (:func:`triangle_hinge`). For *any* metric that is identically 0 by the triangle inequality,
+  so it has no gradient and changes nothing (tests/test_losses.py shows it). The default is the
+  **geodesic slack** d(p_k, p_{k+1}) + d(p_{k+1}, p_{k+2}) - d(p_k, p_{k+2}) >= 0
+  (:func:`triangle_slack`), which is 0 exactly when p_{k+1} lies on a geodesic between its
+  neighbours: it pulls the predicted path towards a geodesic. ``triangle="hinge"`` keeps the
+  literal form for the ablation.
+* L_GRL = L_geo + β·L_Δ (+ anti-collapse terms).
+
+Collapse. The projection is trainable and also produces the targets, so an attraction-only
+loss can shrink everything to one point, and with a learnable c it drives c to its lower bound
+(distances grow with c; notes/hyperbolic.md §3.5). The design against it (:class:`AntiCollapse`):
+
+1. stop-gradient targets from an EMA copy of the projection (``WorldModel.encode_target``);
+2. a *predictive* InfoNCE over distances d with in-batch negatives: each prediction ŝ must be
+   nearer its own target than every other (episode, step) target of the batch;
+3. an *instance* InfoNCE between the online and EMA encodings of the same observation, so the
+   projection keeps distinct observations apart. EMA alone only slows the collapse down (the
+   geodesic head's residual path rewards s_t ≈ s̄_{t+1}); measured on synthetic data the
+   instance term is what keeps the spread up (tests/test_losses.py);
+4. optionally a per-dimension variance floor on online tangent coordinates (off by default).
+
+:func:`target_spread` (mean pairwise d of the batch's targets) and c are in every step's logs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from geoworld_cli.errors import ConfigError
+
+
+@dataclass
+class Batch:
+    """A batch of padded episodes.
+
+    Attributes:
+        features: (B, L+1, D) float32 observation features x_1..x_{L+1}.
+        actions: (B, L) long step labels a_1..a_L, or (B, L, A) float continuous actions.
+        mask: (B, L) bool, **True where step k is a real step**, False for padding (padding is
+            only at the end of an episode; then x_{k+1} is padding too). ``None`` = all real.
+    """
+
+    features: Tensor
+    actions: Tensor
+    mask: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.features.ndim != 3 or self.features.shape[1] < 2:
+            raise ValueError(f"features must be (B, L+1, D) with L >= 1, got {self.features.shape}")
+        b, n = self.features.shape[:2]
+        if tuple(self.actions.shape[:2]) != (b, n - 1):
+            raise ValueError(
+                f"actions must be ({b}, {n - 1}[, A]) for features {tuple(self.features.shape)}, "
+                f"got {tuple(self.actions.shape)}"
+            )
+        if self.mask is not None and tuple(self.mask.shape) != (b, n - 1):
+            raise ValueError(f"mask must be ({b}, {n - 1}), got {tuple(self.mask.shape)}")
+
+    def to(self, device) -> Batch:
+        mask = None if self.mask is None else self.mask.to(device)
+        return Batch(self.features.to(device), self.actions.to(device), mask)
+
+
+@dataclass
+class AntiCollapse:
+    """Weights of the anti-collapse terms added to the SFT and GRL losses.
+
+    Attributes:
+        predictive_weight: weight of :func:`infonce_loss` on (prediction, target) pairs: each
+            prediction must pick its own target among all targets of the batch. With a learned
+            curvature keep at least one InfoNCE term on: without negatives c sinks to c_min.
+        instance_weight: weight of :func:`infonce_loss` on (online, EMA) encodings of the same
+            observation: the projection must keep distinct observations distinct (MoCo-style
+            instance discrimination). This is the term that holds the target spread up.
+        temperature: InfoNCE temperature τ in distance units (logits = -d/τ; for Euclidean,
+            d is the mean L1 times 2·sqrt(S), see :func:`contrast_distances`).
+        variance_weight: weight of :func:`variance_loss` (off by default: a per-dimension floor
+            also inflates the dimensions that data of low intrinsic dimension does not use).
+        variance_floor: per-dimension std floor of online tangent coordinates, in units of
+            S^(-1/2) (the projection's initial per-dimension scale).
+    """
+
+    predictive_weight: float = 0.5
+    instance_weight: float = 0.5
+    temperature: float = 0.5
+    variance_weight: float = 0.0
+    variance_floor: float = 0.5
+
+    def validate(self) -> None:
+        for key in ("predictive_weight", "instance_weight", "variance_weight", "variance_floor"):
+            value = getattr(self, key)
+            if not value >= 0:
+                raise ConfigError(f"invalid {key} = {value!r}: expected a number >= 0")
+        if not self.temperature > 0:
+            raise ConfigError(f"invalid temperature = {self.temperature!r}: expected > 0")
+
+
+# --------------------------------------------------------------------------- helpers
+def masked_mean(values: Tensor, mask: Tensor | None) -> Tensor:
+    """Mean of ``values`` (B, L) over entries where ``mask`` (B, L) is True (all if None)."""
+    if mask is None:
+        return values.mean()
+    m = mask.to(values.dtype)
+    return (values * m).sum() / m.sum().clamp_min(1.0)
+
+
+def observation_mask(mask: Tensor | None) -> Tensor | None:
+    """Step mask (B, L) -> observation mask (B, L+1): x_1 is always real, x_{k+1} iff step k."""
+    if mask is None:
+        return None
+    return torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
+
+
+def _rows(x: Tensor, mask: Tensor | None) -> Tensor:
+    """(B, L, S) -> (N, S): the rows where mask is True (all rows if None)."""
+    return x.reshape(-1, x.shape[-1]) if mask is None else x[mask]
+
+
+def encode_batch(model, batch: Batch) -> tuple[Tensor, Tensor]:
+    """-> (online (B, L+1, S) encodings of x_1..x_{L+1}, EMA targets (B, L+1, S) of the same).
+
+    The predictor's inputs are ``online[:, :-1]`` and its targets ``targets[:, 1:]``."""
+    return model.encode(batch.features), model.encode_target(batch.features)
+
+
+# ------------------------------------------------------------------------------- SFT
+def teacher_forcing_loss(model, states, actions, targets, mask=None) -> Tensor:
+    """L_TF. states (B, L, S) s_1..s_L, actions (B, L[, A]), targets (B, L, S) s̄_2..s̄_{L+1},
+    mask (B, L) True for real steps -> ()."""
+    preds = model.step_all(states, actions)
+    return masked_mean(model.geometry.dist(preds, targets), mask)
+
+
+def rollout_loss(model, states, actions, targets, mask=None, steps: int = 2, first=None) -> Tensor:
+    """L_rollout of V-JEPA 2-AC (``auto_steps`` = ``steps``), from s_1 of each episode.
+
+    z = [ŝ_2, ..., ŝ_{steps+1}], where ŝ_2 is the teacher-forced prediction (pass it as
+    ``first`` (B, S) when already computed; it is not detached) and each later prediction
+    comes from running the predictor on [s_1, ŝ_2, ...] — predictions fed back as state tokens.
+    Returns mean_k d(z_k, s̄_{k+1}) over real steps; shapes as :func:`teacher_forcing_loss`.
+    """
+    n = min(steps, states.shape[1])
+    if first is None:
+        first = model.step_all(states[:, :1], actions[:, :1])[:, 0]
+    seq = [states[:, 0], first]
+    for k in range(1, n):
+        seq.append(model.step_all(torch.stack(seq, dim=1), actions[:, : k + 1])[:, -1])
+    z = torch.stack(seq[1:], dim=1)  # (B, n, S)
+    m = None if mask is None else mask[:, :n]
+    return masked_mean(model.geometry.dist(z, targets[:, :n]), m)
+
+
+def sft_loss(
+    model, batch: Batch, lam: float, reg: AntiCollapse | None = None
+) -> tuple[Tensor, dict[str, float]]:
+    """L_SFT = λ·L_TF + (1-λ)·L_rollout + anti-collapse terms -> (loss (), logs).
+
+    Logs (floats): loss, tf, rollout, predictive_nce, predictive_acc, instance_nce,
+    instance_acc, variance, spread (:func:`target_spread` of the targets), c, alpha.
+    """
+    reg = reg or AntiCollapse()
+    online, target_all = encode_batch(model, batch)
+    states, targets = online[:, :-1], target_all[:, 1:]
+    preds = model.step_all(states, batch.actions)
+    l_tf = masked_mean(model.geometry.dist(preds, targets), batch.mask)
+    l_ro = rollout_loss(model, states, batch.actions, targets, batch.mask, first=preds[:, 0])
+    loss = lam * l_tf + (1 - lam) * l_ro
+    loss, logs = _anti_collapse(model, loss, preds, targets, batch.mask, online, target_all, reg)
+    logs.update(tf=float(l_tf.detach()), rollout=float(l_ro.detach()), loss=float(loss.detach()))
+    return loss, logs
+
+
+# ------------------------------------------------------------------------------- GRL
+def triangle_distances(geometry, path: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """path (B, n, S) -> (d(p_k, p_{k+1}), d(p_{k+1}, p_{k+2}), d(p_k, p_{k+2})), each (B, n-2)."""
+    a, b, c = path[:, :-2], path[:, 1:-1], path[:, 2:]
+    return geometry.dist(a, b), geometry.dist(b, c), geometry.dist(a, c)
+
+
+def triangle_slack(d: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """Geodesic slack d_ab + d_bc - d_ac: >= 0 for a metric, 0 iff b is on an a–c geodesic."""
+    d_ab, d_bc, d_ac = d
+    return d_ab + d_bc - d_ac
+
+
+def triangle_hinge(d: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """The paper's literal [d_ac - d_ab - d_bc]_+: identically 0 for any metric."""
+    d_ab, d_bc, d_ac = d
+    return F.relu(d_ac - d_ab - d_bc)
+
+
+def grl_loss(
+    model,
+    s1: Tensor,
+    actions: Tensor,
+    targets: Tensor,
+    gamma: float,
+    beta: float,
+    triangle: Literal["slack", "hinge"] = "slack",
+    mask: Tensor | None = None,
+    reg: AntiCollapse | None = None,
+    features: Tensor | None = None,
+) -> tuple[Tensor, dict[str, float]]:
+    """L_GRL = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ + anti-collapse -> (loss (), logs).
+
+    s1 (B, S) online start states, actions (B, T[, A]) ground-truth actions, targets (B, T, S)
+    EMA targets s̄_2..s̄_{T+1}, mask (B, T) True for real steps. The discounted sum runs over
+    real steps and is averaged over episodes; L_Δ (``triangle``) is the mean over the triples
+    of [s_1, ŝ_2, .., ŝ_{T+1}] whose last point is real. The instance term needs the episode's
+    ``features`` (B, T+1, D) and is skipped without them (:func:`grl_batch_loss` passes them).
+    Logs: loss, geo, triangle, triangle_slack, triangle_hinge, and those of :func:`sft_loss`'s
+    anti-collapse part.
+    """
+    if triangle not in ("slack", "hinge"):
+        raise ConfigError(f"invalid triangle = {triangle!r}: expected 'slack' or 'hinge'")
+    reg = reg or AntiCollapse()
+    preds = model.rollout(s1, actions)  # (B, T, S)
+    d = model.geometry.dist(preds, targets)  # (B, T)
+    disc = gamma ** torch.arange(d.shape[1], device=d.device, dtype=d.dtype)
+    m = torch.ones_like(d, dtype=torch.bool) if mask is None else mask
+    l_geo = (d * disc * m.to(d.dtype)).sum(1).mean()
+    if d.shape[1] >= 2:
+        dd = triangle_distances(model.geometry, torch.cat([s1[:, None], preds], dim=1))
+        slack = masked_mean(triangle_slack(dd), m[:, 1:])
+        hinge = masked_mean(triangle_hinge(dd), m[:, 1:])
+    else:
+        slack = hinge = d.new_zeros(())
+    l_tri = slack if triangle == "slack" else hinge
+    loss = l_geo + beta * l_tri
+    online = target_all = None
+    if features is not None:
+        online, target_all = model.encode(features), model.encode_target(features)
+    loss, logs = _anti_collapse(model, loss, preds, targets, mask, online, target_all, reg)
+    logs.update(
+        geo=float(l_geo.detach()),
+        triangle=float(l_tri.detach()),
+        triangle_slack=float(slack.detach()),
+        triangle_hinge=float(hinge.detach()),
+        loss=float(loss.detach()),
+    )
+    return loss, logs
+
+
+def grl_batch_loss(
+    model,
+    batch: Batch,
+    gamma: float,
+    beta: float,
+    triangle: Literal["slack", "hinge"] = "slack",
+    reg: AntiCollapse | None = None,
+) -> tuple[Tensor, dict[str, float]]:
+    """:func:`grl_loss` on a :class:`Batch`: s_1 = encode(x_1), targets = EMA(x_2..x_{T+1})."""
+    s1 = model.encode(batch.features[:, 0])
+    targets = model.encode_target(batch.features[:, 1:])
+    return grl_loss(
+        model, s1, batch.actions, targets, gamma, beta, triangle, batch.mask, reg, batch.features
+    )
+
+
+# ---------------------------------------------------------------------- anti-collapse
+def contrast_distances(geometry, x: Tensor, y: Tensor) -> Tensor:
+    """(N, S), (M, S) -> (N, M) distances for the contrastive logits.
+
+    The geometry's own distance, except that Euclidean mean-L1 is multiplied by 2·sqrt(S): it
+    is ~S^(-1/2) smaller than a Euclidean norm, and near the origin the ball's d ~ 2|Δv|, so
+    one temperature means the same in both geometries.
+    """
+    d = geometry.cdist(x, y)
+    if getattr(geometry, "name", "") == "euclidean" and getattr(geometry, "distance", "") == "l1":
+        d = d * (2.0 * x.shape[-1] ** 0.5)
+    return d
+
+
+def infonce_loss(
+    queries: Tensor, keys: Tensor, geometry, temperature: float = 0.5, mask=None
+) -> Tensor:
+    """InfoNCE with in-batch negatives: queries, keys (B, L, S) (or (N, S)), mask (B, L).
+
+    Query i's positive is key i; every other real key of the batch is a negative;
+    logits = -d(q_i, k_j)/τ (:func:`contrast_distances`). Returns () (0 with < 2 rows).
+    """
+    return _infonce(queries, keys, geometry, temperature, mask)[0]
+
+
+def _infonce(queries, keys, geometry, temperature, mask) -> tuple[Tensor, Tensor]:
+    """-> (loss (), top-1 accuracy ())."""
+    q, k = _rows(queries, mask), _rows(keys, mask)
+    if q.shape[0] < 2:
+        return q.new_zeros(()), q.new_ones(())
+    logits = -contrast_distances(geometry, q, k) / temperature
+    labels = torch.arange(q.shape[0], device=q.device)
+    acc = (logits.detach().argmax(1) == labels).to(logits.dtype).mean()
+    return F.cross_entropy(logits, labels), acc
+
+
+def variance_loss(states: Tensor, geometry, floor: float, mask=None) -> Tensor:
+    """Per-dimension std floor on tangent coordinates: mean_j relu(floor - std_j(logmap0 s)).
+
+    states (B, L, S) (or (N, S)) points, mask (B, L), ``floor`` in tangent units -> ()."""
+    v = geometry.logmap0(_rows(states, mask))
+    if v.shape[0] < 2:
+        return v.new_zeros(())
+    return F.relu(floor - (v.var(dim=0) + 1e-8).sqrt()).mean()
+
+
+@torch.no_grad()
+def target_spread(states: Tensor, geometry, mask=None) -> Tensor:
+    """Mean distance d over distinct pairs of a batch of states -> () (0 with < 2 rows).
+
+    states (..., S), or (B, L, S) with mask (B, L). The collapse indicator in the logs.
+    """
+    x = _rows(states, mask)
+    n = x.shape[0]
+    if n < 2:
+        return x.new_zeros(())
+    off = ~torch.eye(n, dtype=torch.bool, device=x.device)
+    return geometry.cdist(x, x)[off].mean()
+
+
+def _anti_collapse(model, loss, preds, targets, mask, online, target_all, reg: AntiCollapse):
+    """loss + weighted InfoNCE / variance terms -> (loss, logs with the collapse monitors).
+
+    preds, targets (B, T, S) with step mask (B, T); online, target_all (B, T+1, S) encodings of
+    every observation (or None: no instance or variance term).
+    """
+    g, tau = model.geometry, reg.temperature
+    logs: dict[str, float] = {}
+    nce, acc = _infonce(preds, targets, g, tau, mask)
+    if reg.predictive_weight > 0:
+        loss = loss + reg.predictive_weight * nce
+    logs.update(predictive_nce=float(nce.detach()), predictive_acc=float(acc))
+    if online is not None:
+        omask = observation_mask(mask)
+        inst, iacc = _infonce(online, target_all, g, tau, omask)
+        if reg.instance_weight > 0:
+            loss = loss + reg.instance_weight * inst
+        floor = reg.variance_floor * online.shape[-1] ** -0.5
+        var = variance_loss(online, g, floor, omask)
+        if reg.variance_weight > 0:
+            loss = loss + reg.variance_weight * var
+        logs.update(instance_nce=float(inst.detach()), instance_acc=float(iacc))
+        logs.update(variance=float(var.detach()))
+    if not torch.isfinite(loss.detach()):
+        raise FloatingPointError(f"non-finite loss {float(loss.detach())}: {logs}")
+    logs["spread"] = float(target_spread(targets, g, mask))
+    logs["c"] = model.curvature
+    logs["alpha"] = float(model.projection.log_alpha.detach().exp())
+    return loss, logs

@@ -26,7 +26,7 @@ app = typer.Typer(
     help="GeoWorld: hyperbolic world models, trained and planned with from the shell. Stages "
     "read and write artifacts in a run directory (--run DIR), so each resumes on its own.",
     no_args_is_help=True,
-    rich_markup_mode="rich",
+    rich_markup_mode="markdown",
     pretty_exceptions_show_locals=False,
     add_completion=False,
 )

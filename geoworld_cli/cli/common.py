@@ -26,8 +26,10 @@ RunOpt = Annotated[
     Path,
     typer.Option(
         "--run",
+        "--run-dir",
         envvar="GEOWORLD_RUN",
-        help="Run directory that holds this stage's artifacts (env GEOWORLD_RUN).",
+        help="Run directory that holds this stage's artifacts (env GEOWORLD_RUN; --run-dir is "
+        "an alias for use under torchrun, whose own parser takes --run as --run-path).",
         show_default=True,
     ),
 ]

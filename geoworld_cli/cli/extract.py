@@ -40,7 +40,7 @@ def extract(
         typer.Option(
             "--data-root",
             help="Dataset folder (CrossTask: holds tasks_primary.txt and annotations/; COIN: "
-            "holds COIN.json; videos in videos/<id>.mp4|webm|mkv).",
+            "holds COIN.json; videos in videos/`<id>`.mp4|webm|mkv).",
         ),
     ] = None,
     encoder: Annotated[

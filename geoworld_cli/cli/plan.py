@@ -1,7 +1,288 @@
-"""CLI command module 'plan' (being written)."""
+"""``geoworld plan``: plans for every test episode, per method, checkpoint and horizon.
+
+Each (method, checkpoint, horizon) is its own stage (``plan.<method>-<checkpoint>-T<h>``,
+folder ``RUN/plans/<method>-<checkpoint>-T<h>``) and is skipped when up to date. Library
+imports happen inside the command.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
 
 import typer
 
+from geoworld_cli.cli.common import (
+    DEFAULT_RUN,
+    ConfigOpt,
+    ForceOpt,
+    FromOpt,
+    JsonOpt,
+    RunOpt,
+    console,
+    err_console,
+    handle_errors,
+    open_run,
+    print_json,
+)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the app."""
+    app.command("plan")(plan)
+
+
+def _given(**values: Any) -> dict[str, Any]:
+    return {k: v for k, v in values.items() if v is not None}
+
+
+@handle_errors
+def plan(
+    run: RunOpt = DEFAULT_RUN,
+    from_run: FromOpt = None,
+    config: ConfigOpt = None,
+    horizon: Annotated[
+        list[int] | None,
+        typer.Option("--horizon", "-T", help="Plan length T; repeat for several (-T 3 -T 4)."),
+    ] = None,
+    method: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--method",
+            help="cem (default), random, retrieval, oracle (synthetic data: the true world) or "
+            "exhaustive (all A^T sequences); repeat for several.",
+        ),
+    ] = None,
+    checkpoint: Annotated[
+        str | None,
+        typer.Option(
+            "--checkpoint",
+            help="Model of cem/exhaustive: sft (default) or grl. Baselines use none.",
+        ),
+    ] = None,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="CEM samples N per iteration (800).")
+    ] = None,
+    elites: Annotated[int | None, typer.Option("--elites", help="CEM elites K (80).")] = None,
+    iterations: Annotated[
+        int | None, typer.Option("--iterations", help="CEM iterations I (10).")
+    ] = None,
+    smoothing: Annotated[
+        float | None,
+        typer.Option(
+            "--smoothing",
+            help="Laplace pseudo-count added to every candidate in the CEM refit (0.1).",
+        ),
+    ] = None,
+    alpha: Annotated[
+        float | None,
+        typer.Option("--alpha", help="CEM EMA weight of the old distribution, in [0, 1) (0)."),
+    ] = None,
+    restrict_to_task: Annotated[
+        bool | None,
+        typer.Option(
+            "--restrict-to-task/--all-actions",
+            help="Candidates = the episode's task steps (stage label gets '_task'); default all.",
+        ),
+    ] = None,
+    split: Annotated[
+        str | None, typer.Option("--split", help="Episodes of this split label (test).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of CEM and random (0).")] = None,
+    max_batch: Annotated[
+        int | None,
+        typer.Option("--max-batch", help="Most sequences rolled out at once (memory bound)."),
+    ] = None,
+    convention: Annotated[
+        str | None,
+        typer.Option("--convention", help="Episode convention: pdpp, p3iv, schema or plain."),
+    ] = None,
+    device: Annotated[
+        str | None, typer.Option("--device", help="Torch device of the model (cpu, cuda).")
+    ] = None,
+    sharing: Annotated[
+        str | None,
+        typer.Option(
+            "--sharing",
+            help="Rollout sharing: tree (one step per distinct prefix), dedup or none.",
+        ),
+    ] = None,
+    retrieval_metric: Annotated[
+        str | None,
+        typer.Option("--retrieval-metric", help="Retrieval distance: cosine (default) or l2."),
+    ] = None,
+    exhaustive_limit: Annotated[
+        int | None,
+        typer.Option("--exhaustive-limit", help="Largest A^T exhaustive search accepts."),
+    ] = None,
+    goal_projection: Annotated[
+        str | None,
+        typer.Option("--goal-projection", help="Goal encoding: target (EMA, default) or online."),
+    ] = None,
+    precision: Annotated[
+        str | None,
+        typer.Option(
+            "--precision",
+            help="CEM search rollouts in float32 (default) or bfloat16 (autocast; ~2x faster on "
+            "CPUs with AMX; written energies stay float32).",
+        ),
+    ] = None,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")
+    ] = True,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Plan every episode of a split with CEM on a trained world model, or a baseline.
+
+    Writes `RUN/plans/<method>-<checkpoint>-T<h>/{plans.parquet, summary.json}` per method and
+    horizon; prints SR / mAcc / mIoU and episodes/s, and the CEM search gap when exhaustive
+    plans for the same checkpoint and horizon exist.
+    """
+    from geoworld_cli.config import build_config, load_recipe, recipe_section
+    from geoworld_cli.planning.planner import PlanConfig, run_plan, search_gap_report
+
+    recipe = load_recipe(config)
+    source = str(config) if config else "config"
+    section = recipe_section(recipe, "plan", source)
+    methods = method or [section.get("method", "cem")]
+    any_model = any(m in ("cem", "exhaustive") for m in methods)
+    rd = open_run(run, from_run)
+    results, gaps = [], []
+    with _Progress(progress and not as_json) as bar:
+        for m in methods:
+            uses_model = m in ("cem", "exhaustive")
+            # A recipe's or the command line's checkpoint applies to the model methods only.
+            values = {
+                k: v
+                for k, v in section.items()
+                if k != "method" and (uses_model or k != "checkpoint")
+            }
+            cfg = build_config(
+                PlanConfig,
+                values,
+                _given(
+                    method=m,
+                    horizons=horizon,
+                    # with model-free methods only, a --checkpoint is a mistake: let it fail
+                    checkpoint=checkpoint if uses_model or not any_model else None,
+                    samples=samples,
+                    elites=elites,
+                    iterations=iterations,
+                    smoothing=smoothing,
+                    alpha=alpha,
+                    restrict_to_task=restrict_to_task,
+                    split=split,
+                    seed=seed,
+                    max_batch=max_batch,
+                    convention=convention,
+                    device=device,
+                    sharing=sharing,
+                    retrieval_metric=retrieval_metric,
+                    exhaustive_limit=exhaustive_limit,
+                    goal_projection=goal_projection,
+                    precision=precision,
+                ),
+                source=source,
+                section="plan",
+            )
+            res = run_plan(rd, cfg, force=force, progress=bar.update)
+            for s in res.sets:
+                results.append(s)
+                if s.skipped and not as_json:
+                    err_console.print(
+                        f"[green]{s.key}[/] is up to date (same config and inputs); "
+                        "use --force to rerun it"
+                    )
+            if cfg.method in ("cem", "exhaustive"):
+                for h in cfg.horizons:
+                    gap = search_gap_report(rd, cfg.checkpoint, h, cfg.restrict_to_task)
+                    if gap is not None and gap not in gaps:
+                        gaps.append(gap)
+    if as_json:
+        print_json(
+            {
+                "run": str(run),
+                "plans": [
+                    {
+                        "key": s.key,
+                        "horizon": s.horizon,
+                        "out_dir": str(s.out_dir),
+                        "skipped": s.skipped,
+                        "summary": s.summary,
+                    }
+                    for s in results
+                ],
+                "search_gap": gaps,
+            }
+        )
+        return
+    _print_tables(results, gaps, run)
+
+
+class _Progress:
+    """A rich progress bar on stderr with one task per stage key (or nothing)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> _Progress:
+        if self.enabled:
+            from rich.progress import Progress
+
+            self.bar = Progress(console=err_console, transient=True)
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def update(self, key: str, done: int, total: int) -> None:
+        if self.bar is None:
+            return
+        if key not in self.tasks:
+            self.tasks[key] = self.bar.add_task(key, total=total)
+        self.bar.update(self.tasks[key], completed=done)
+
+
+def _print_tables(results: list, gaps: list, run: Any) -> None:
+    from rich.table import Table
+
+    def fmt(value: Any, spec: str = ".2f") -> str:
+        return "-" if value is None else format(value, spec)
+
+    table = Table(title=f"plans — run {run}")
+    cols = ("method", "ckpt", "T", "episodes", "SR", "mAcc", "mIoU", "ep/s", "E(pred)", "E(gt)")
+    for col in cols:
+        table.add_column(col, justify="left" if col in ("method", "ckpt") else "right")
+    for s in results:
+        sm = s.summary
+        metrics = sm.get("metrics") or {}
+        table.add_row(
+            str(sm.get("label", "?")) + (" [dim](up to date)[/]" if s.skipped else ""),
+            str(sm.get("checkpoint", "?")),
+            str(s.horizon),
+            str(sm.get("episodes", "-")),
+            fmt(metrics.get("sr")),
+            fmt(metrics.get("macc")),
+            fmt(metrics.get("miou")),
+            fmt(sm.get("episodes_per_s"), ".1f"),
+            fmt(sm.get("energy_pred_mean"), ".3f"),
+            fmt(sm.get("energy_gt_mean"), ".3f"),
+        )
+    console.print(table)
+    if gaps:
+        gt = Table(title="CEM search gap (vs exhaustive search)")
+        for col in ("checkpoint", "T", "episodes", "optimum found", "same sequence", "E ratio"):
+            gt.add_column(col, justify="right")
+        for g in gaps:
+            gt.add_row(
+                g["checkpoint"] + ("+task" if g.get("task") else ""),
+                str(g["horizon"]),
+                str(int(g["episodes"])),
+                f"{100 * g['found']:.1f} %",
+                f"{100 * g['same_sequence']:.1f} %",
+                f"{g['energy_ratio']:.4f}",
+            )
+        console.print(gt)

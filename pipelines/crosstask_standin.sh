@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The real CrossTask episode structure end to end without the original videos: render stand-in
+# videos for the real annotations (real tasks, steps, order, relative timing; time compressed),
+# extract, train both geometries, plan and evaluate under the PDPP convention.
+#
+#   pipelines/crosstask_standin.sh CROSSTASK_DIR [ROOT] [MAX_VIDEOS]
+#   e.g. pipelines/crosstask_standin.sh ../shared/data/crosstask runs/ct-standin 360
+set -euo pipefail
+SRC=${1:?usage: crosstask_standin.sh CROSSTASK_DIR [ROOT] [MAX_VIDEOS]}
+ROOT=${2:-runs/crosstask-standin}
+MAX=${3:-360}
+
+geoworld synth --from-annotations "$SRC" --layout crosstask --out "$ROOT/data" \
+  --max-videos "$MAX" --time-scale 0.1
+geoworld dataset info --dataset synthetic --data-root "$ROOT/data" --horizon 3 --horizon 4
+geoworld extract --run "$ROOT/base" --dataset synthetic --data-root "$ROOT/data" --encoder pixels
+geoworld plan --run "$ROOT/base" -T 3 -T 4 --method random --method retrieval
+for geometry in hyperbolic euclidean; do
+  geoworld sft --run "$ROOT/$geometry" --from "$ROOT/base" --geometry "$geometry" \
+    --preset tiny --max-steps 1500
+  geoworld plan --run "$ROOT/$geometry" --from "$ROOT/base" -T 3 -T 4 --checkpoint sft
+done
+geoworld evaluate --run "$ROOT/base" --run "$ROOT/hyperbolic" --run "$ROOT/euclidean"

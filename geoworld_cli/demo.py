@@ -176,15 +176,12 @@ def run_demo(
             lambda: run_synth(synth_cfg, force=force),
             skipped_of=lambda r: r.rendered == 0,
         )
-        extract_cfg = build_config(
-            ExtractConfig,
-            {
-                "dataset": "synthetic",
-                "data_root": str(data_dir),
-                "encoder": resolve_encoder(cfg.encoder),
-            },
-            source="demo",
-        )
+        encoder = resolve_encoder(cfg.encoder or budget.encoder)
+        extract_values = {"dataset": "synthetic", "data_root": str(data_dir), "encoder": encoder}
+        if encoder == "efficientnet-lite0":
+            # ~50 frames/s on 2 cores: one frame per observation keeps the demo in budget.
+            extract_values.update(obs="image", frames=1)
+        extract_cfg = build_config(ExtractConfig, extract_values, source="demo")
         step("extract", base.root, lambda: run_extract(base, extract_cfg, force=force))
         for method in BASELINES:
             plan_cfg = build_config(

@@ -34,8 +34,10 @@ class DemoConfig:
     """Options of ``geoworld demo`` (recipe table ``[demo]``).
 
     preset: budgets of every stage ("test" or "demo"). encoder: frozen encoder of the extract
-    (None = the preset's: "pixels" for test, "auto" for demo; "auto" = efficientnet-lite0 when
-    its optional package is installed, else pixels).
+    (None = "pixels", the preset's; "auto" = efficientnet-lite0 when its optional package is
+    installed, else pixels). Measured on the demo world, pixels features give the retrieval
+    baseline 27.5 % SR at T=3 against 16.4 % with EfficientNet-Lite0 (ImageNet features miss
+    the small scene changes) and extract 35x faster, so pixels is the demo's default.
     horizons: plan lengths T. seed: seed of every stage. The remaining fields override the
     preset (None keeps it).
     """
@@ -77,11 +79,29 @@ class Budget:
     iterations: int
     grid: int
     delta_size: int
+    synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
 
 
 PRESETS: dict[str, Budget] = {
     "test": Budget("test", "pixels", (3, 4), "tiny", 150, 60, 32, 128, 16, 4, 15, 120),
-    "demo": Budget("demo", "auto", (3, 4, 5, 6), "tiny", 1000, 300, 64, 256, 32, 6, 31, 400),
+    # 100 videos per task: the model's test accuracy is data-bound (58 % → 89 % one-step action
+    # accuracy after GRL going from 30 to 100 videos per task); a smaller test fraction keeps
+    # the number of test episodes (and so the CEM time) about the same.
+    "demo": Budget(
+        "demo",
+        "pixels",
+        (3, 4, 5, 6),
+        "tiny",
+        1000,
+        500,
+        64,
+        256,
+        32,
+        6,
+        31,
+        400,
+        synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
+    ),
 }
 
 
@@ -168,7 +188,12 @@ def run_demo(
 
     def body(ctx):
         synth_cfg = make_config(
-            {"preset": budget.synth_preset, "seed": cfg.seed, "out": str(data_dir)}
+            {
+                "preset": budget.synth_preset,
+                "seed": cfg.seed,
+                "out": str(data_dir),
+                **dict(budget.synth),
+            }
         )
         step(
             "synth",

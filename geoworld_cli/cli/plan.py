@@ -252,29 +252,35 @@ def _print_tables(results: list, gaps: list, run: Any) -> None:
     def fmt(value: Any, spec: str = ".2f") -> str:
         return "-" if value is None else format(value, spec)
 
-    table = Table(title=f"plans — run {run}")
-    cols = ("method", "ckpt", "T", "episodes", "SR", "mAcc", "mIoU", "ep/s", "E(pred)", "E(gt)")
+    def rate(value: Any) -> str:
+        if value is None:
+            return "-"
+        return f"{value:.0f}" if value >= 100 else f"{value:.1f}"
+
+    table = Table(title=f"plans — run {run}", caption="* up to date (not rerun)")
+    cols = ("method", "ckpt", "T", "n", "SR", "mAcc", "mIoU", "ep/s", "E(pred)", "E(gt)")
     for col in cols:
-        table.add_column(col, justify="left" if col in ("method", "ckpt") else "right")
+        left = col in ("method", "ckpt")
+        table.add_column(col, justify="left" if left else "right", no_wrap=col == "method")
     for s in results:
         sm = s.summary
         metrics = sm.get("metrics") or {}
         table.add_row(
-            str(sm.get("label", "?")) + (" [dim](up to date)[/]" if s.skipped else ""),
+            str(sm.get("label", "?")) + ("*" if s.skipped else ""),
             str(sm.get("checkpoint", "?")),
             str(s.horizon),
             str(sm.get("episodes", "-")),
-            fmt(metrics.get("sr")),
-            fmt(metrics.get("macc")),
-            fmt(metrics.get("miou")),
-            fmt(sm.get("episodes_per_s"), ".1f"),
+            fmt(metrics.get("sr"), ".1f"),
+            fmt(metrics.get("macc"), ".1f"),
+            fmt(metrics.get("miou"), ".1f"),
+            rate(sm.get("episodes_per_s")),
             fmt(sm.get("energy_pred_mean"), ".3f"),
             fmt(sm.get("energy_gt_mean"), ".3f"),
         )
     console.print(table)
     if gaps:
         gt = Table(title="CEM search gap (vs exhaustive search)")
-        for col in ("checkpoint", "T", "episodes", "optimum found", "same sequence", "E ratio"):
+        for col in ("checkpoint", "T", "n", "optimum found", "same plan", "E ratio"):
             gt.add_column(col, justify="right")
         for g in gaps:
             gt.add_row(

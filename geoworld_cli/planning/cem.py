@@ -1,0 +1,371 @@
+"""Cross-entropy method planners: categorical (step labels) and Gaussian (continuous actions).
+
+Both minimise the terminal energy ``energy(rollout(s1, a_{1:T})[:, -1], goal)`` for E episodes
+at once, and keep the best sequence seen so far (the returned plan never has a higher energy
+than any sequence evaluated).
+
+Categorical CEM (``categorical_cem``), after galilai-group/stable-worldmodel's
+``CategoricalCEMSolver`` (``shared/notes/vjepa2.md`` §4):
+
+- one categorical distribution per step, p (E, T, A), uniform over the candidate actions at first;
+- each iteration draws N sequences per episode; sample 0 is the current argmax (the discrete
+  analogue of mean inclusion);
+- all E × N sequences are scored by batched rollouts, in chunks of at most ``max_batch``
+  sequences; with ``sharing="tree"`` each distinct prefix is stepped once (``rollout.py``),
+  with ``"dedup"`` each distinct sequence is rolled out once, with ``"none"`` every sample;
+  with ``memo`` (tree/dedup) a sequence already scored in an earlier iteration is not rolled
+  out again;
+- the K lowest-energy samples (stable sort, ties to the lower sample index) are the elites; the
+  refit is their per-step one-hot frequency with Laplace smoothing ``smoothing`` (a pseudo-count
+  added to every candidate action, so no candidate reaches probability 0 while smoothing > 0),
+  then an EMA ``p <- alpha * p_old + (1 - alpha) * p_new`` (``alpha`` weighs the *old*
+  distribution, the momentum convention of V-JEPA 2-AC, pitfall 2).
+
+Gaussian CEM (``gaussian_cem``), V-JEPA 2-AC style (§1.6): mean 0 and std ``init_std`` at first,
+samples clipped to [low, high], sample 0 = the (clipped) mean, elite mean and unbiased std
+refit with momentum (weight on the old value), and a std floor ``min_std`` against collapse
+(pitfall 3).
+
+``precision="bfloat16"`` runs the search's rollouts under bfloat16 autocast (the geometry
+stays float32; about 2x faster on CPUs with AMX); the returned energies are recomputed in
+float32 for the returned plans. The default is float32 throughout.
+
+Randomness: each episode has its own ``torch.Generator`` (seeded from the run seed and the
+episode id by the caller), so a plan does not depend on the other episodes planned with it, on
+their order, or on ``max_batch``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from geoworld_cli.config import check
+from geoworld_cli.planning.rollout import SequenceMemo, score_sequences
+from geoworld_cli.planning.types import (
+    Plans,
+    RolloutModel,
+    check_mask,
+    check_states,
+    episode_seeds,
+    generators,
+    terminal_energy,
+)
+
+
+@dataclass
+class CategoricalCEMConfig:
+    """Categorical CEM budget and update rule (defaults: the paper's 800 / 80 / 10)."""
+
+    samples: int = 800
+    elites: int = 80
+    iterations: int = 10
+    smoothing: float = 0.1
+    alpha: float = 0.0
+    max_batch: int = 4096
+    sharing: Literal["tree", "dedup", "none"] = "tree"
+    memo: bool = True
+    precision: Literal["float32", "bfloat16"] = "float32"
+
+    def validate(self) -> None:
+        check(self.samples >= 2, "samples", self.samples, "an integer >= 2")
+        check(
+            1 <= self.elites <= self.samples,
+            "elites",
+            self.elites,
+            f"an integer in [1, samples = {self.samples}]",
+        )
+        check(self.iterations >= 1, "iterations", self.iterations, "an integer >= 1")
+        check(self.smoothing >= 0, "smoothing", self.smoothing, "a number >= 0")
+        check(0 <= self.alpha < 1, "alpha", self.alpha, "a number in [0, 1)")
+        check(self.max_batch >= 1, "max_batch", self.max_batch, "an integer >= 1")
+        check(
+            self.sharing in ("tree", "dedup", "none"),
+            "sharing",
+            self.sharing,
+            "'tree', 'dedup' or 'none'",
+        )
+        check(
+            self.precision in ("float32", "bfloat16"),
+            "precision",
+            self.precision,
+            "'float32' or 'bfloat16'",
+        )
+
+
+@dataclass
+class CEMResult:
+    """Result of a CEM run over E episodes.
+
+    Attributes:
+        actions: (E, T) int64 best sequence seen (or (E, T, A) float for the Gaussian CEM).
+        energy: (E,) float32 its terminal energy.
+        probs: (E, T, A) final categorical distribution (Gaussian: the final mean, (E, T, A)).
+        history: per-iteration (I, E) tensors: ``best`` (best-so-far energy after the
+            iteration), ``elite_mean`` (mean elite energy), ``incumbent`` (energy of sample 0).
+        evaluated: number of model steps actually taken (after prefix sharing / dedup).
+    """
+
+    actions: Tensor
+    energy: Tensor
+    probs: Tensor
+    history: dict[str, Tensor] = field(default_factory=dict)
+    evaluated: int = 0
+    std: Tensor | None = None
+
+
+def sample_categorical(probs: Tensor, n: int, gens: Sequence[torch.Generator]) -> Tensor:
+    """(E, T, A) probabilities -> (E, n, T) int64 draws, episode e drawn with ``gens[e]``.
+
+    Inverse-CDF sampling with u in (0, total]: an action of probability 0 is never drawn.
+    """
+    e, t, _ = probs.shape
+    u = torch.empty(e, t, n, dtype=probs.dtype)
+    for i, g in enumerate(gens):
+        u[i] = 1.0 - torch.rand(t, n, generator=g, dtype=probs.dtype)  # (0, 1]
+    cdf = probs.cumsum(-1)
+    u = u * cdf[..., -1:]
+    idx = torch.searchsorted(cdf.contiguous(), u.contiguous())
+    return idx.clamp_(max=probs.shape[-1] - 1).transpose(1, 2).contiguous()
+
+
+@torch.no_grad()
+def categorical_cem(
+    model: RolloutModel,
+    s1: Tensor,
+    goal: Tensor,
+    horizon: int,
+    num_actions: int,
+    cfg: CategoricalCEMConfig,
+    seeds: Sequence[int],
+    allowed: Tensor | None = None,
+) -> CEMResult:
+    """Plan step-label sequences of length ``horizon`` for E episodes.
+
+    Args:
+        model: rollout/energy world model (see ``planning/types.py``).
+        s1, goal: (E, S) start and goal states (any device; bookkeeping is on the CPU).
+        horizon: T >= 1.
+        num_actions: A, the vocabulary size.
+        cfg: budget and update rule.
+        seeds: E per-episode seeds (``planning.types.episode_seeds``).
+        allowed: optional (E, A) bool mask of candidate actions (task restriction); off = all.
+
+    Returns:
+        :class:`CEMResult` with the best sequence seen per episode and its energy.
+    """
+    cfg.validate()
+    check_states(s1, goal)
+    e = s1.shape[0]
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if len(seeds) != e:
+        raise ValueError(f"got {len(seeds)} seeds for {e} episodes")
+    mask = check_mask(allowed, e, num_actions)
+    maskf = (
+        torch.ones(e, 1, num_actions) if mask is None else mask.to(torch.float32)[:, None, :]
+    )  # (E, 1, A)
+    n_cand = maskf.sum(-1, keepdim=True)  # (E, 1, 1)
+    probs = (maskf / n_cand).expand(e, horizon, num_actions).contiguous()
+    gens = generators(seeds)
+
+    best_seq = torch.zeros(e, horizon, dtype=torch.int64)
+    best_e = torch.full((e,), float("inf"))
+    hist = {"best": [], "elite_mean": [], "incumbent": []}
+    evaluated = 0
+    ar = torch.arange(e)
+    memo = SequenceMemo() if cfg.memo and cfg.sharing != "none" else None
+    low_precision = cfg.precision == "bfloat16"
+    for _ in range(cfg.iterations):
+        seqs = sample_categorical(probs, cfg.samples, gens)  # (E, N, T)
+        seqs[:, 0] = probs.argmax(-1)
+        with torch.autocast(s1.device.type, torch.bfloat16, enabled=low_precision):
+            energies, n_eval = score_sequences(
+                model, s1, goal, seqs, num_actions, cfg.max_batch, cfg.sharing, memo
+            )
+        evaluated += n_eval
+
+        i_min = energies.argmin(1)  # first minimum
+        e_min = energies[ar, i_min]
+        better = e_min < best_e
+        best_e = torch.where(better, e_min, best_e)
+        best_seq[better] = seqs[ar, i_min][better]
+
+        order = torch.sort(energies, dim=1, stable=True).indices[:, : cfg.elites]  # (E, K)
+        elites = torch.gather(seqs, 1, order[..., None].expand(-1, -1, horizon))  # (E, K, T)
+        counts = torch.zeros(e, horizon, num_actions)
+        counts.scatter_add_(2, elites.transpose(1, 2), torch.ones(e, horizon, cfg.elites))
+        new = (counts + cfg.smoothing * maskf) / (cfg.elites + cfg.smoothing * n_cand)
+        probs = cfg.alpha * probs + (1.0 - cfg.alpha) * new
+
+        hist["best"].append(best_e.clone())
+        hist["elite_mean"].append(torch.gather(energies, 1, order).mean(1))
+        hist["incumbent"].append(energies[:, 0].clone())
+    history = {k: torch.stack(v) for k, v in hist.items()}
+    if low_precision:  # the search ran in bfloat16: report the plans' float32 energies
+        dev = s1.device
+        best_e = terminal_energy(model, s1, best_seq.to(dev), goal, cfg.max_batch)
+    return CEMResult(best_seq, best_e, probs, history, evaluated)
+
+
+@dataclass
+class GaussianCEMConfig:
+    """Gaussian CEM for continuous actions (defaults: the V-JEPA 2-AC wrapper, §1.6).
+
+    ``momentum_mean`` / ``momentum_std`` weigh the *old* value:
+    ``mean <- (1 - m) * elite_mean + m * mean``. ``low`` / ``high`` clip every sample (None =
+    unbounded); ``min_std`` floors the std after each update.
+    """
+
+    samples: int = 400
+    elites: int = 10
+    iterations: int = 10
+    init_std: float = 1.0
+    min_std: float = 0.05
+    momentum_mean: float = 0.15
+    momentum_std: float = 0.15
+    low: float | None = None
+    high: float | None = None
+    max_batch: int = 4096
+
+    def validate(self) -> None:
+        check(self.samples >= 2, "samples", self.samples, "an integer >= 2")
+        check(
+            2 <= self.elites <= self.samples,
+            "elites",
+            self.elites,
+            f"an integer in [2, samples = {self.samples}] (the std needs two elites)",
+        )
+        check(self.iterations >= 1, "iterations", self.iterations, "an integer >= 1")
+        check(self.init_std > 0, "init_std", self.init_std, "a positive number")
+        check(self.min_std >= 0, "min_std", self.min_std, "a number >= 0")
+        for key in ("momentum_mean", "momentum_std"):
+            value = getattr(self, key)
+            check(0 <= value < 1, key, value, "a number in [0, 1)")
+        if self.low is not None and self.high is not None:
+            check(self.low < self.high, "low", self.low, f"a number below high = {self.high}")
+        check(self.max_batch >= 1, "max_batch", self.max_batch, "an integer >= 1")
+
+
+def _clip(x: Tensor, low: float | None, high: float | None) -> Tensor:
+    if low is None and high is None:
+        return x
+    return x.clamp(min=low, max=high)
+
+
+@torch.no_grad()
+def gaussian_cem(
+    model: RolloutModel,
+    s1: Tensor,
+    goal: Tensor,
+    horizon: int,
+    action_dim: int,
+    cfg: GaussianCEMConfig,
+    seeds: Sequence[int],
+    init_mean: Tensor | None = None,
+) -> CEMResult:
+    """Plan continuous action sequences (E, T, A) minimising the terminal energy.
+
+    Args:
+        s1, goal: (E, S) start and goal states.
+        horizon: T; action_dim: A.
+        seeds: E per-episode seeds.
+        init_mean: optional (E, T, A) initial mean (default 0, clipped to the bounds).
+
+    Returns:
+        :class:`CEMResult`: ``actions`` the best sample seen (E, T, A), ``probs`` the final
+        mean, ``std`` the final std.
+    """
+    cfg.validate()
+    check_states(s1, goal)
+    e = s1.shape[0]
+    if len(seeds) != e:
+        raise ValueError(f"got {len(seeds)} seeds for {e} episodes")
+    shape = (e, horizon, action_dim)
+    mean = torch.zeros(shape) if init_mean is None else init_mean.detach().float().cpu().clone()
+    if mean.shape != shape:
+        raise ValueError(f"init_mean has shape {tuple(mean.shape)}, expected {shape}")
+    mean = _clip(mean, cfg.low, cfg.high)
+    std = torch.full(shape, float(cfg.init_std))
+    gens = generators(seeds)
+    n, k = cfg.samples, cfg.elites
+    dev = s1.device
+    s1_rep = s1.repeat_interleave(n, 0)
+    goal_rep = goal.repeat_interleave(n, 0)
+
+    best = mean.clone()
+    best_e = torch.full((e,), float("inf"))
+    hist = {"best": [], "elite_mean": [], "incumbent": []}
+    ar = torch.arange(e)
+    for _ in range(cfg.iterations):
+        noise = torch.stack([torch.randn((n, *shape[1:]), generator=g) for g in gens])
+        cand = _clip(mean[:, None] + std[:, None] * noise, cfg.low, cfg.high)  # (E, N, T, A)
+        cand[:, 0] = mean
+        flat = cand.reshape(e * n, horizon, action_dim).to(dev)
+        energies = terminal_energy(model, s1_rep, flat, goal_rep, cfg.max_batch).view(e, n)
+
+        i_min = energies.argmin(1)
+        e_min = energies[ar, i_min]
+        better = e_min < best_e
+        best_e = torch.where(better, e_min, best_e)
+        best[better] = cand[ar, i_min][better]
+
+        order = torch.sort(energies, dim=1, stable=True).indices[:, :k]
+        elites = torch.gather(cand, 1, order[:, :, None, None].expand(-1, -1, *shape[1:]))
+        mean = (1 - cfg.momentum_mean) * elites.mean(1) + cfg.momentum_mean * mean
+        std = (1 - cfg.momentum_std) * elites.std(1) + cfg.momentum_std * std
+        std = std.clamp(min=cfg.min_std)
+
+        hist["best"].append(best_e.clone())
+        hist["elite_mean"].append(torch.gather(energies, 1, order).mean(1))
+        hist["incumbent"].append(energies[:, 0].clone())
+    history = {k_: torch.stack(v) for k_, v in hist.items()}
+    return CEMResult(best, best_e, mean, history, cfg.iterations * e * n * horizon, std=std)
+
+
+class CEMPlanner:
+    """``plan(episodes)`` with categorical CEM on a world model.
+
+    Args:
+        model: the world model (rollout, energy).
+        states: ``episodes -> (s1 (E, S), goal (E, S))`` encoded start and goal states.
+        num_actions: A.
+        cfg: CEM budget and update rule.
+        seed: run seed (per-episode seeds come from it and the episode ids).
+        task_mask: optional ``episodes -> (E, A) bool`` candidate mask (task restriction).
+    """
+
+    name = "cem"
+
+    def __init__(
+        self,
+        model: RolloutModel,
+        states: Callable[[Sequence], tuple[Tensor, Tensor]],
+        num_actions: int,
+        cfg: CategoricalCEMConfig,
+        seed: int = 0,
+        task_mask: Callable[[Sequence], Tensor] | None = None,
+    ):
+        cfg.validate()
+        self.model = model
+        self.states = states
+        self.num_actions = num_actions
+        self.cfg = cfg
+        self.seed = seed
+        self.task_mask = task_mask
+        self.evaluated = 0
+
+    def plan(self, episodes: Sequence) -> Plans:
+        horizon = episodes[0].horizon
+        s1, goal = self.states(episodes)
+        allowed = self.task_mask(episodes) if self.task_mask is not None else None
+        seeds = episode_seeds(self.seed, [ep.episode_id for ep in episodes])
+        res = categorical_cem(
+            self.model, s1, goal, horizon, self.num_actions, self.cfg, seeds, allowed
+        )
+        self.evaluated += res.evaluated
+        return Plans(res.actions, res.energy)

@@ -63,7 +63,7 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class Budget:
-    """Per-preset budgets. The demo's CEM budget (256 / 32 / 6) is below the paper's 800 / 80 /
+    """Per-preset budgets. The demo's CEM budget (200 / 25 / 5) is below the paper's 800 / 80 /
     10 to keep the demo under 10 minutes on 2 cores; ``--samples/--elites/--iterations`` (or
     ``geoworld plan``) restore it."""
 
@@ -92,12 +92,12 @@ PRESETS: dict[str, Budget] = {
         "pixels",
         (3, 4, 5, 6),
         "tiny",
-        1000,
+        800,
         500,
         64,
-        256,
-        32,
-        6,
+        200,
+        25,
+        5,
         31,
         400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
@@ -211,7 +211,15 @@ def run_demo(
         for method in BASELINES:
             plan_cfg = build_config(
                 PlanConfig,
-                {"method": method, "checkpoint": "none", "horizons": horizons, "seed": cfg.seed},
+                {
+                    "method": method,
+                    "checkpoint": "none",
+                    "horizons": horizons,
+                    "seed": cfg.seed,
+                    # The unrestricted oracle search grows as A^T over world states (100 s at
+                    # T = 5..6 on the demo world); within the task's steps it takes seconds.
+                    "restrict_to_task": method == "oracle",
+                },
                 source="demo",
             )
             step(

@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 
@@ -248,6 +249,8 @@ class OraclePlanner:
         self.restrict_to_task = restrict_to_task
         self.max_states = max_states
         self._memo: dict[tuple, OracleResult] = {}
+        # Episodes of one task share most of their reachable states: memoise the transitions.
+        self._step = functools.lru_cache(maxsize=1 << 21)(world.step)
 
     def candidates(self, task_id: str) -> tuple[int, ...]:
         if not self.restrict_to_task:
@@ -285,7 +288,7 @@ class OraclePlanner:
             res = self._memo.get(key)
             if res is None:
                 res = oracle_search(
-                    self.world.step, start, goal, horizon, cand, max_states=self.max_states
+                    self._step, start, goal, horizon, cand, max_states=self.max_states
                 )
                 self._memo[key] = res
             seq = res.sequence if res.sequence is not None else (cand[0],) * horizon

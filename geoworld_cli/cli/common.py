@@ -112,3 +112,13 @@ def report_skip(outcome: Any, as_json: bool) -> None:
             f"[green]{outcome.key}[/] is up to date (same config and inputs); "
             "use --force to rerun it"
         )
+
+
+def human_bytes(n: int) -> str:
+    """1536 -> "1.5 KB" (powers of 1024)."""
+    value = float(n)
+    for unit in ("B", "KB", "MB", "GB"):
+        if value < 1024 or unit == "GB":
+            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    return f"{n} B"

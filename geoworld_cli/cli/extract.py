@@ -17,6 +17,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    human_bytes,
     open_run,
     print_json,
 )
@@ -276,15 +277,6 @@ class _BarProgress:
         self._progress.console.print(f"[yellow]notice:[/] {message}", highlight=False)
 
 
-def _human_bytes(n: int) -> str:
-    size = float(n)
-    for unit in ("B", "KB", "MB", "GB"):
-        if size < 1024 or unit == "GB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024
-    return f"{n} B"
-
-
 def _summary(result) -> None:
     from rich.table import Table
 
@@ -304,7 +296,7 @@ def _summary(result) -> None:
         "parts",
         f"{result.parts_computed} computed, {result.parts_reused} reused, of {result.parts_total}",
     )
-    table.add_row("bytes written", _human_bytes(result.bytes_written))
+    table.add_row("bytes written", human_bytes(result.bytes_written))
     table.add_row("wall time", f"{result.wall_s:.1f} s")
     console.print(table)
     if result.failures:

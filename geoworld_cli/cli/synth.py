@@ -14,6 +14,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    human_bytes,
     print_json,
 )
 
@@ -201,7 +202,7 @@ def _summary(r) -> None:
         str(r.actions),
         f"{r.videos} ({r.rendered} new)",
         str(r.frames),
-        _human_bytes(r.bytes),
+        human_bytes(r.bytes),
         f"{r.seconds:.1f}",
         vps,
     )
@@ -210,12 +211,3 @@ def _summary(r) -> None:
         f"splits: {r.train_videos} train / {r.test_videos} test videos, {r.segments} annotated "
         f"steps; config hash {r.config_hash}"
     )
-
-
-def _human_bytes(n: int) -> str:
-    value = float(n)
-    for unit in ("B", "KB", "MB", "GB"):
-        if value < 1024 or unit == "GB":
-            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
-        value /= 1024
-    return f"{n} B"

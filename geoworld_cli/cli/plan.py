@@ -125,6 +125,32 @@ def plan(
             "CPUs with AMX; written energies stay float32).",
         ),
     ] = None,
+    prior_weight: Annotated[
+        float | None,
+        typer.Option(
+            "--prior-weight",
+            help="cem only: weight w of a step-transition prior in the CEM score, energy + w * "
+            "(mean -log p per step) under a first-order Markov chain fitted on the train split's "
+            "videos; separates step orders that reach the same goal. 0 (default) = off; > 0 "
+            "labels the stage 'cem_prior' (its own folder).",
+        ),
+    ] = None,
+    prior_smoothing: Annotated[
+        float | None,
+        typer.Option(
+            "--prior-smoothing",
+            help="Laplace pseudo-count added to every start and transition count of the step "
+            "prior (1.0).",
+        ),
+    ] = None,
+    prior_start: Annotated[
+        str | None,
+        typer.Option(
+            "--prior-start",
+            help="Start distribution of the step prior: window (default; every step, since an "
+            "episode may start anywhere in a video) or video (first steps of the videos).",
+        ),
+    ] = None,
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")
     ] = True,
@@ -145,16 +171,22 @@ def plan(
     section = recipe_section(recipe, "plan", source)
     methods = method or [section.get("method", "cem")]
     any_model = any(m in ("cem", "exhaustive") for m in methods)
+    any_cem = "cem" in methods
+    prior_keys = ("prior_weight", "prior_smoothing", "prior_start")
     rd = open_run(run, from_run)
     results, gaps = [], []
     with _Progress(progress and not as_json) as bar:
         for m in methods:
             uses_model = m in ("cem", "exhaustive")
             # A recipe's or the command line's checkpoint applies to the model methods only.
+            # ... and the step prior to cem only (alone, another method rejects a weight > 0).
+            prior_applies = m == "cem" or not any_cem
             values = {
                 k: v
                 for k, v in section.items()
-                if k != "method" and (uses_model or k != "checkpoint")
+                if k != "method"
+                and (uses_model or k != "checkpoint")
+                and (prior_applies or k not in prior_keys)
             }
             cfg = build_config(
                 PlanConfig,
@@ -180,6 +212,9 @@ def plan(
                     exhaustive_limit=exhaustive_limit,
                     goal_projection=goal_projection,
                     precision=precision,
+                    prior_weight=prior_weight if prior_applies else None,
+                    prior_smoothing=prior_smoothing if prior_applies else None,
+                    prior_start=prior_start if prior_applies else None,
                 ),
                 source=source,
                 section="plan",

@@ -11,8 +11,10 @@ Poincaré ball, "Euclidean" for the V-JEPA 2 baseline), checkpoint ``sft`` is "S
 is "SFT+GRL" (GRL starts from the SFT checkpoint). Model-free baselines are "Random",
 "Retrieval", "Oracle"; a non-CEM method that uses a checkpoint carries both, e.g.
 "GeoWorld SFT (Exhaustive)", and a plan restricted to the episode's task actions (stage label
-``<method>_task``) adds "task", e.g. "GeoWorld SFT (task)". A label that occurs in several runs
-gets the run name appended.
+``<method>_task``) adds "task", e.g. "GeoWorld SFT (task)", and a CEM plan scored with the
+train-split step-transition prior (stage label ``<method>_prior`` or ``<method>_task_prior``)
+adds "prior", e.g. "GeoWorld SFT+GRL (prior)", "GeoWorld SFT (task, prior)". A label that
+occurs in several runs gets the run name appended.
 
 Model vs search error, over the *failed* episodes (pred != gt) whose two energies are known:
 the planner minimises energy, so E(gt) < E(pred) means a better sequence existed under the model
@@ -35,13 +37,15 @@ from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.run.rundir import RunDir
 
 #: ``plan.<method>-<checkpoint>-T<h>``; method and checkpoint are lower-case words; a method
-#: ending in ``_task`` had its candidates restricted to the episode's task.
+#: ending in ``_task`` had its candidates restricted to the episode's task, one ending in
+#: ``_prior`` (after any ``_task``) scored its plans with a step-transition prior.
 PLAN_KEY = re.compile(r"^plan\.(?P<method>[a-z0-9_]+)-(?P<checkpoint>[a-z0-9_]+)-T(?P<h>\d+)$")
 
 #: The model file the sft and grl stages write (``training/trainer.py`` MODEL_FILE).
 MODEL_FILE = "model.safetensors"
 
 TASK_SUFFIX = "_task"
+PRIOR_SUFFIX = "_prior"
 
 PLAN_COLUMNS = ("episode_id", "task_id", "horizon", "pred", "gt", "energy_pred", "energy_gt")
 METRICS = ("sr", "macc", "miou")
@@ -87,6 +91,7 @@ class PlanSet:
     folder: Path  # RUN/plans/<method>-<checkpoint>-T<h>
     geometry: str | None = None  # "hyperbolic" | "euclidean" | None (no model involved)
     restricted: bool = False  # candidates restricted to the episode's task (label "<m>_task")
+    prior: bool = False  # CEM score with the step prior (label "<m>_prior" / "<m>_task_prior")
 
     @property
     def plans_path(self) -> Path:
@@ -133,6 +138,7 @@ class Row:
     checkpoint: str
     geometry: str | None
     restricted: bool = False
+    prior: bool = False
     plan_sets: dict[int, PlanSet] = field(default_factory=dict)  # horizon -> plan set
 
 
@@ -154,6 +160,9 @@ def find_plan_sets(run: RunDir) -> list[PlanSet]:
             continue
         folder = run.path(rec.get("out_dir") or f"plans/{key[len('plan.') :]}")
         method = m["method"]
+        prior = method.endswith(PRIOR_SUFFIX)
+        if prior:
+            method = method[: -len(PRIOR_SUFFIX)]
         restricted = method.endswith(TASK_SUFFIX)
         ps = PlanSet(
             run=run,
@@ -163,6 +172,7 @@ def find_plan_sets(run: RunDir) -> list[PlanSet]:
             horizon=int(m["h"]),
             folder=folder,
             restricted=restricted,
+            prior=prior,
         )
         if not ps.plans_path.is_file():
             raise RunError(
@@ -242,11 +252,19 @@ def _checkpoint_geometry(run: RunDir) -> str:
     )
 
 
-def row_label(method: str, checkpoint: str, geometry: str | None, restricted: bool = False) -> str:
+def row_label(
+    method: str,
+    checkpoint: str,
+    geometry: str | None,
+    restricted: bool = False,
+    prior: bool = False,
+) -> str:
     """Paper-style label, e.g. ("cem", "grl", "hyperbolic") -> "GeoWorld SFT+GRL".
 
     A non-CEM search over a model names the method, a task-restricted plan says so:
-    ("exhaustive", "sft", "euclidean", True) -> "Euclidean SFT (Exhaustive, task)".
+    ("exhaustive", "sft", "euclidean", True) -> "Euclidean SFT (Exhaustive, task)", and so does
+    a plan with the step prior: ("cem", "grl", "hyperbolic", prior=True) ->
+    "GeoWorld SFT+GRL (prior)".
     """
     method_name = METHOD_NAMES.get(method, method.capitalize())
     extras = []
@@ -259,20 +277,23 @@ def row_label(method: str, checkpoint: str, geometry: str | None, restricted: bo
             extras.append(method_name)
     if restricted:
         extras.append("task")
+    if prior:
+        extras.append("prior")
     return f"{base} ({', '.join(extras)})" if extras else base
 
 
 def build_rows(runs: list[RunDir]) -> list[Row]:
     """Group every completed plan stage of ``runs`` into labelled, ordered rows."""
-    rows: dict[tuple[int, str, str, str | None, bool], Row] = {}
+    rows: dict[tuple[int, str, str, str | None, bool, bool], Row] = {}
     for run_index, run in enumerate(runs):
         for ps in find_plan_sets(run):
             if ps.uses_model:
                 ps.geometry = run_geometry(run, ps)
-            label = row_label(ps.method, ps.checkpoint, ps.geometry, ps.restricted)
-            key = (run_index, ps.method, ps.checkpoint, ps.geometry, ps.restricted)
+            label = row_label(ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior)
+            key = (run_index, ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior)
             row = rows.setdefault(
-                key, Row(label, run, ps.method, ps.checkpoint, ps.geometry, ps.restricted)
+                key,
+                Row(label, run, ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior),
             )
             row.plan_sets[ps.horizon] = ps
     ordered = sorted(
@@ -284,6 +305,7 @@ def build_rows(runs: list[RunDir]) -> list[Row]:
             _CHECKPOINT_RANK.get(kv[1].checkpoint, 3),
             kv[1].checkpoint,
             kv[1].restricted,
+            kv[1].prior,
             kv[0][0],
         ),
     )
@@ -425,6 +447,7 @@ def build_report(
             "checkpoint": row.checkpoint,
             "geometry": row.geometry,
             "restrict_to_task": row.restricted,
+            "prior": row.prior,
             "horizons": {},
             "per_task": {},
             "errors": {},

@@ -21,6 +21,11 @@ Categorical CEM (``categorical_cem``), after galilai-group/stable-worldmodel's
   then an EMA ``p <- alpha * p_old + (1 - alpha) * p_new`` (``alpha`` weighs the *old*
   distribution, the momentum convention of V-JEPA 2-AC, pitfall 2).
 
+Optionally (``prior_cost``, ``prior_weight`` > 0; default off) the categorical search minimises
+``energy + prior_weight * prior_cost(sequence)``, e.g. a step-transition prior fitted on the
+training split (``prior.py``), which separates step orders that reach the same goal state; the
+returned energy is still the pure terminal energy of the returned plan.
+
 Gaussian CEM (``gaussian_cem``), V-JEPA 2-AC style (§1.6): mean 0 and std ``init_std`` at first,
 samples clipped to [low, high], sample 0 = the (clipped) mean, elite mean and unbiased std
 refit with momentum (weight on the old value), and a std floor ``min_std`` against collapse
@@ -106,7 +111,8 @@ class CEMResult:
         energy: (E,) float32 its terminal energy.
         probs: (E, T, A) final categorical distribution (Gaussian: the final mean, (E, T, A)).
         history: per-iteration (I, E) tensors: ``best`` (best-so-far energy after the
-            iteration), ``elite_mean`` (mean elite energy), ``incumbent`` (energy of sample 0).
+            iteration), ``elite_mean`` (mean elite energy), ``incumbent`` (energy of sample 0);
+            with a step prior in categorical CEM these are scores (energy + weight * prior).
         evaluated: number of model steps actually taken (after prefix sharing / dedup).
     """
 
@@ -143,6 +149,8 @@ def categorical_cem(
     cfg: CategoricalCEMConfig,
     seeds: Sequence[int],
     allowed: Tensor | None = None,
+    prior_cost: Callable[[Tensor], Tensor] | None = None,
+    prior_weight: float = 0.0,
 ) -> CEMResult:
     """Plan step-label sequences of length ``horizon`` for E episodes.
 
@@ -154,11 +162,19 @@ def categorical_cem(
         cfg: budget and update rule.
         seeds: E per-episode seeds (``planning.types.episode_seeds``).
         allowed: optional (E, A) bool mask of candidate actions (task restriction); off = all.
+        prior_cost: optional ``(E, N, T) int64 -> (E, N) float32`` sequence cost (e.g.
+            ``TransitionPrior.cost``); with ``prior_weight`` > 0 the search minimises the score
+            ``energy + prior_weight * prior_cost`` (elites, best-so-far and ``history``), while
+            the returned ``energy`` stays the model's terminal energy of the returned plan.
+            Without it (or with weight 0) the search is exactly the energy-only one.
+        prior_weight: weight of ``prior_cost`` (>= 0).
 
     Returns:
         :class:`CEMResult` with the best sequence seen per episode and its energy.
     """
     cfg.validate()
+    check(prior_weight >= 0, "prior_weight", prior_weight, "a number >= 0")
+    use_prior = prior_cost is not None and prior_weight > 0
     check_states(s1, goal)
     e = s1.shape[0]
     if horizon < 1:
@@ -175,6 +191,7 @@ def categorical_cem(
 
     best_seq = torch.zeros(e, horizon, dtype=torch.int64)
     best_e = torch.full((e,), float("inf"))
+    best_s = best_e.clone()  # best score (= best_e without a prior)
     hist = {"best": [], "elite_mean": [], "incumbent": []}
     evaluated = 0
     ar = torch.arange(e)
@@ -188,23 +205,30 @@ def categorical_cem(
                 model, s1, goal, seqs, num_actions, cfg.max_batch, cfg.sharing, memo
             )
         evaluated += n_eval
+        if use_prior:
+            scores = energies + prior_weight * prior_cost(seqs).to(energies)
+            if torch.isnan(scores).any():
+                raise FloatingPointError("NaN in the CEM score (energy + prior)")
+        else:
+            scores = energies
 
-        i_min = energies.argmin(1)  # first minimum
-        e_min = energies[ar, i_min]
-        better = e_min < best_e
-        best_e = torch.where(better, e_min, best_e)
+        i_min = scores.argmin(1)  # first minimum
+        s_min = scores[ar, i_min]
+        better = s_min < best_s
+        best_s = torch.where(better, s_min, best_s)
+        best_e = torch.where(better, energies[ar, i_min], best_e)
         best_seq[better] = seqs[ar, i_min][better]
 
-        order = torch.sort(energies, dim=1, stable=True).indices[:, : cfg.elites]  # (E, K)
+        order = torch.sort(scores, dim=1, stable=True).indices[:, : cfg.elites]  # (E, K)
         elites = torch.gather(seqs, 1, order[..., None].expand(-1, -1, horizon))  # (E, K, T)
         counts = torch.zeros(e, horizon, num_actions)
         counts.scatter_add_(2, elites.transpose(1, 2), torch.ones(e, horizon, cfg.elites))
         new = (counts + cfg.smoothing * maskf) / (cfg.elites + cfg.smoothing * n_cand)
         probs = cfg.alpha * probs + (1.0 - cfg.alpha) * new
 
-        hist["best"].append(best_e.clone())
-        hist["elite_mean"].append(torch.gather(energies, 1, order).mean(1))
-        hist["incumbent"].append(energies[:, 0].clone())
+        hist["best"].append(best_s.clone())
+        hist["elite_mean"].append(torch.gather(scores, 1, order).mean(1))
+        hist["incumbent"].append(scores[:, 0].clone())
     history = {k: torch.stack(v) for k, v in hist.items()}
     if low_precision:  # the search ran in bfloat16: report the plans' float32 energies
         dev = s1.device
@@ -337,6 +361,8 @@ class CEMPlanner:
         cfg: CEM budget and update rule.
         seed: run seed (per-episode seeds come from it and the episode ids).
         task_mask: optional ``episodes -> (E, A) bool`` candidate mask (task restriction).
+        prior_cost, prior_weight: optional step-sequence prior added to the CEM score
+            (``categorical_cem``; e.g. ``prior.TransitionPrior.cost``).
     """
 
     name = "cem"
@@ -349,8 +375,13 @@ class CEMPlanner:
         cfg: CategoricalCEMConfig,
         seed: int = 0,
         task_mask: Callable[[Sequence], Tensor] | None = None,
+        prior_cost: Callable[[Tensor], Tensor] | None = None,
+        prior_weight: float = 0.0,
     ):
         cfg.validate()
+        check(prior_weight >= 0, "prior_weight", prior_weight, "a number >= 0")
+        self.prior_cost = prior_cost
+        self.prior_weight = prior_weight
         self.model = model
         self.states = states
         self.num_actions = num_actions
@@ -365,7 +396,16 @@ class CEMPlanner:
         allowed = self.task_mask(episodes) if self.task_mask is not None else None
         seeds = episode_seeds(self.seed, [ep.episode_id for ep in episodes])
         res = categorical_cem(
-            self.model, s1, goal, horizon, self.num_actions, self.cfg, seeds, allowed
+            self.model,
+            s1,
+            goal,
+            horizon,
+            self.num_actions,
+            self.cfg,
+            seeds,
+            allowed,
+            self.prior_cost,
+            self.prior_weight,
         )
         self.evaluated += res.evaluated
         return Plans(res.actions, res.energy)

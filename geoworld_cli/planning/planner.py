@@ -13,10 +13,12 @@ writing ``RUN/plans/<label>-<checkpoint>-T<h>/``:
   loading, encoding or the ground truth's energy), SR/mAcc/mIoU, energies, model geometry.
 
 ``label`` is the method, with ``_task`` appended when candidates are restricted to the
-episode's task (reported separately). Methods ``cem`` and ``exhaustive`` search a world model
-(checkpoint ``sft`` or ``grl``: ``RUN/<checkpoint>/model.safetensors`` of the run where that
-stage completed, this one or ``--from``); ``random``, ``retrieval`` and ``oracle`` use none
-(checkpoint ``none``). Features come from the completed ``extract``.
+episode's task and then ``_prior`` when CEM adds a step-transition prior to its score
+(``prior_weight`` > 0; e.g. ``cem_task_prior``), each reported separately. Methods ``cem`` and
+``exhaustive`` search a world model (checkpoint ``sft`` or ``grl``:
+``RUN/<checkpoint>/model.safetensors`` of the run where that stage completed, this one or
+``--from``); ``random``, ``retrieval`` and ``oracle`` use none (checkpoint ``none``).
+Features come from the completed ``extract``.
 
 States, in float32: s_1 = ``model.encode(x_1)`` (the online projection, what the predictor is
 fed in training) and the goal = ``model.encode_target(x_{T+1})`` (the EMA target projection,
@@ -25,6 +27,12 @@ the online projection instead. The ground-truth sequence's energy is computed th
 
 Task restriction: the candidate actions of an episode are the step classes annotated in any
 video of its task (every split: the task's step list, not the test labels of that episode).
+
+Step prior (cem only, off by default): with ``prior_weight`` w > 0, CEM minimises
+``energy + w * prior.cost(sequence)`` where the prior is a first-order Markov chain over step
+labels fitted on the *train* split's videos only (``prior.py``; Laplace pseudo-count
+``prior_smoothing``, start distribution ``prior_start``). ``energy_pred`` stays the model's
+terminal energy; ``summary.json`` records the weight and the fitted prior (key ``prior``).
 
 Only fields that change the plans enter the stage's config hash: ``max_batch``, ``device``,
 ``sharing`` and ``episode_block`` are performance knobs (recorded in ``summary.json``); they
@@ -73,7 +81,9 @@ class PlanConfig:
     exhaustive_limit: largest V^T searched exhaustively. oracle_max_states: largest BFS layer.
     goal_projection: "target" (EMA) or "online". precision: "float32", or "bfloat16" autocast
     for CEM's search rollouts (energies written are float32). episode_block: episodes planned
-    per call.
+    per call. prior_weight: weight of the train-split step-transition prior in the CEM score
+    (0 = off, the energy alone); prior_smoothing: its Laplace pseudo-count; prior_start: its
+    start distribution, "window" (step marginal) or "video" (first steps), see ``prior.py``.
     """
 
     method: Method = "cem"
@@ -97,6 +107,9 @@ class PlanConfig:
     goal_projection: Literal["target", "online"] = "target"
     precision: Literal["float32", "bfloat16"] = "float32"
     episode_block: int = 64
+    prior_weight: float = 0.0
+    prior_smoothing: float = 1.0
+    prior_start: Literal["window", "video"] = "window"
 
     def __post_init__(self) -> None:
         if self.checkpoint is None:
@@ -142,11 +155,45 @@ class PlanConfig:
         check(self.oracle_max_states >= 1, "oracle_max_states", self.oracle_max_states, ">= 1")
         check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
         check(bool(self.split), "split", self.split, "a split label such as 'test'")
+        check(
+            math.isfinite(self.prior_weight) and self.prior_weight >= 0,
+            "prior_weight",
+            self.prior_weight,
+            "a finite number >= 0 (0 = no step prior)",
+        )
+        if self.prior_weight > 0:
+            check(
+                self.method == "cem",
+                "prior_weight",
+                self.prior_weight,
+                f"0 for method {self.method} (the step prior only enters CEM's score)",
+            )
+        check(
+            math.isfinite(self.prior_smoothing) and self.prior_smoothing >= 0,
+            "prior_smoothing",
+            self.prior_smoothing,
+            "a finite number >= 0",
+        )
+        check(
+            self.prior_start in ("window", "video"),
+            "prior_start",
+            self.prior_start,
+            "'window' or 'video'",
+        )
+
+    @property
+    def uses_prior(self) -> bool:
+        return self.method == "cem" and self.prior_weight > 0
 
     @property
     def label(self) -> str:
-        """The method as it appears in stage keys: ``cem`` or ``cem_task`` (task restriction)."""
-        return self.method + ("_task" if self.restrict_to_task else "")
+        """The method as it appears in stage keys: ``cem``, ``cem_task`` (task restriction),
+        ``cem_prior`` (step prior) or ``cem_task_prior`` (both; always in this order)."""
+        return (
+            self.method
+            + ("_task" if self.restrict_to_task else "")
+            + ("_prior" if self.uses_prior else "")
+        )
 
     def stage_name(self, horizon: int) -> str:
         return f"{self.label}-{self.checkpoint}-T{horizon}"
@@ -160,6 +207,8 @@ class PlanConfig:
         if self.method == "cem":
             keep |= {"samples", "elites", "iterations", "smoothing", "alpha", "goal_projection"}
             keep |= {"precision"}
+            if self.uses_prior:  # without a prior the config (and its hash) is as before
+                keep |= {"prior_weight", "prior_smoothing", "prior_start"}
         elif self.method == "exhaustive":
             keep |= {"exhaustive_limit", "goal_projection"}
         elif self.method == "retrieval":
@@ -352,7 +401,16 @@ def _build_planner(cfg: PlanConfig, horizon: int, store, ds, inputs: dict[str, P
                 sharing=cfg.sharing,
                 precision=cfg.precision,
             )
-            planner = CEMPlanner(model, states, num_actions, ccfg, cfg.seed, mask_fn)
+            prior_cost = None
+            if cfg.uses_prior:
+                from geoworld_cli.planning.prior import fit_from_dataset
+
+                prior = fit_from_dataset(ds, cfg.prior_smoothing, cfg.prior_start)
+                prior_cost = prior.cost
+                info["prior"] = prior.to_dict()
+            planner = CEMPlanner(
+                model, states, num_actions, ccfg, cfg.seed, mask_fn, prior_cost, cfg.prior_weight
+            )
         else:
             from geoworld_cli.planning.exhaustive import ExhaustivePlanner
 
@@ -499,6 +557,7 @@ def _plan_horizon(
         "horizon": horizon,
         "split": cfg.split,
         "restrict_to_task": cfg.restrict_to_task,
+        "prior_weight": cfg.prior_weight if cfg.uses_prior else 0.0,
         "episodes": len(episodes),
         "dropped_episodes": dropped,
         "elapsed_s": round(elapsed, 4),

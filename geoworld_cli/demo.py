@@ -27,6 +27,10 @@ from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execu
 
 GEOMETRIES = ("hyperbolic", "euclidean")
 BASELINES = ("random", "retrieval", "oracle")
+#: Weight of the step-transition prior, relative to each episode's start-goal energy. Chosen
+#: on the demo world at T=3 (0.05 / 0.1 / 0.3 gave 25.9 / 25.7 / 18.5 % SR hyperbolic and
+#: 20.3 / 24.6 / 18.5 % Euclidean): the value that treats both geometries alike.
+PRIOR_WEIGHT = 0.1
 
 
 @dataclass
@@ -262,7 +266,11 @@ def run_demo(
                 run.root,
                 lambda r=run, c=grl_cfg: run_grl(r, c, force=force, progress=progress),
             )
-            for checkpoint in ("sft", "grl"):
+            # Pure energy planning (the paper's method) for both checkpoints, and the GRL model
+            # with the training step-transition prior as a tie-break between step orders that
+            # reach the same goal (see PRIOR_WEIGHT).
+            variants = (("sft", 0.0), ("grl", 0.0), ("grl", PRIOR_WEIGHT))
+            for checkpoint, prior_weight in variants:
                 plan_cfg = build_config(
                     PlanConfig,
                     {
@@ -273,11 +281,13 @@ def run_demo(
                         "elites": elites,
                         "iterations": iterations,
                         "seed": cfg.seed,
+                        "prior_weight": prior_weight,
                     },
                     source="demo",
                 )
+                name = f"plan cem {geometry} {checkpoint}" + (" +prior" if prior_weight else "")
                 step(
-                    f"plan cem {geometry} {checkpoint}",
+                    name,
                     run.root,
                     lambda r=run, c=plan_cfg: run_plan(r, c, force=force),
                     skipped_of=lambda res: all(s.skipped for s in res.sets),

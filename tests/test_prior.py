@@ -121,10 +121,11 @@ class ConstantEnergy(FlatEnergy):
 def brute_force_score(model, s1, goal, prior, weight, a, t):
     """(argmin over all A^T sequences of energy + weight * prior cost, its score), loops."""
     best, best_score = None, float("inf")
+    scale = float(model.energy(s1[:1], goal[:1]))  # the weight is relative to d(s1, goal)
     for seq in itertools.product(range(a), repeat=t):
         x = torch.tensor([seq])
         en = float(model.energy(model.rollout(s1[:1], x)[:, -1], goal[:1]))
-        score = en + weight * float(prior.cost(x))
+        score = en + weight * scale * float(prior.cost(x))
         if score < best_score:
             best, best_score = seq, score
     return best, best_score

@@ -108,10 +108,10 @@ def demo(
     if as_json:
         print_json(result.to_dict())
         return
-    from rich.markdown import Markdown
-
     console.rule(f"GeoWorld demo ({cfg.preset} preset) — {result.seconds:.0f} s")
-    console.print(Markdown(result.markdown.split("\n\n## ")[0]))
+    # The Markdown table as text: it stays readable at any terminal width and pastes as is.
+    table = result.markdown.split("\n\n## ")[0]
+    console.print(table, soft_wrap=True, markup=False, highlight=False)
     console.print(f"results: {result.results_json}")
     for name, path in sorted(result.plots.items()):
         console.print(f"plot {name}: {path}")

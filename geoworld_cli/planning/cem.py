@@ -22,9 +22,10 @@ Categorical CEM (``categorical_cem``), after galilai-group/stable-worldmodel's
   distribution, the momentum convention of V-JEPA 2-AC, pitfall 2).
 
 Optionally (``prior_cost``, ``prior_weight`` > 0; default off) the categorical search minimises
-``energy + prior_weight * prior_cost(sequence)``, e.g. a step-transition prior fitted on the
-training split (``prior.py``), which separates step orders that reach the same goal state; the
-returned energy is still the pure terminal energy of the returned plan.
+``energy + prior_weight * energy(s_1, goal) * prior_cost(sequence)``, e.g. a step-transition
+prior fitted on the training split (``prior.py``), which separates step orders that reach the
+same goal state. The weight is relative to the episode's start-goal energy, so it means the
+same in both geometries; the returned energy is still the pure terminal energy of the plan.
 
 Gaussian CEM (``gaussian_cem``), V-JEPA 2-AC style (§1.6): mean 0 and std ``init_std`` at first,
 samples clipped to [low, high], sample 0 = the (clipped) mean, elite mean and unbiased std
@@ -164,7 +165,8 @@ def categorical_cem(
         allowed: optional (E, A) bool mask of candidate actions (task restriction); off = all.
         prior_cost: optional ``(E, N, T) int64 -> (E, N) float32`` sequence cost (e.g.
             ``TransitionPrior.cost``); with ``prior_weight`` > 0 the search minimises the score
-            ``energy + prior_weight * prior_cost`` (elites, best-so-far and ``history``), while
+            ``energy + prior_weight * d(s1, goal) * prior_cost`` (the weight is relative to
+            the episode's start-goal energy; elites, best-so-far and ``history``), while
             the returned ``energy`` stays the model's terminal energy of the returned plan.
             Without it (or with weight 0) the search is exactly the energy-only one.
         prior_weight: weight of ``prior_cost`` (>= 0).
@@ -197,6 +199,11 @@ def categorical_cem(
     ar = torch.arange(e)
     memo = SequenceMemo() if cfg.memo and cfg.sharing != "none" else None
     low_precision = cfg.precision == "bfloat16"
+    if use_prior:
+        # The weight is relative to each episode's start-goal energy d(s_1, goal), so one value
+        # means the same for the ball's geodesic distance and the Euclidean mean-L1 energy.
+        start_energy = model.energy(s1, goal).detach().float().reshape(e, 1)
+        prior_scale = prior_weight * start_energy.clamp_min(1e-12).cpu()
     for _ in range(cfg.iterations):
         seqs = sample_categorical(probs, cfg.samples, gens)  # (E, N, T)
         seqs[:, 0] = probs.argmax(-1)
@@ -206,7 +213,7 @@ def categorical_cem(
             )
         evaluated += n_eval
         if use_prior:
-            scores = energies + prior_weight * prior_cost(seqs).to(energies)
+            scores = energies + prior_scale * prior_cost(seqs).to(energies)
             if torch.isnan(scores).any():
                 raise FloatingPointError("NaN in the CEM score (energy + prior)")
         else:

@@ -32,7 +32,8 @@ def test_demo_test_preset_end_to_end_and_resume(tmp_path: Path):
     out = json.loads(res.stdout)
     report = json.loads(Path(out["results_json"]).read_text())
     labels = {row["label"] for row in report["rows"]}
-    assert {"Random", "Retrieval", "Oracle", "GeoWorld SFT", "Euclidean SFT"} <= labels
+    expected = {"Random", "Retrieval", "Oracle (task)", "GeoWorld SFT", "GeoWorld SFT+GRL"}
+    assert expected | {"Euclidean SFT", "Euclidean SFT+GRL (prior)"} <= labels
     for png in out["plots"].values():
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A rerun skips every sub-stage that is up to date.

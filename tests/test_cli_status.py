@@ -67,3 +67,10 @@ def test_status_reads_env_var(tmp_path: Path):
     RunDir(tmp_path / "envrun")
     res = runner.invoke(app, ["status", "--json"], env={"GEOWORLD_RUN": str(tmp_path / "envrun")})
     assert res.exit_code == 0 and json.loads(res.output)["run"] == str(tmp_path / "envrun")
+
+
+def test_status_on_a_file_says_it_is_not_a_folder(tmp_path: Path):
+    f = tmp_path / "file.txt"
+    f.write_text("x")
+    res = runner.invoke(app, ["status", "--run", str(f)])
+    assert res.exit_code == 2 and "exists but is not a folder" in res.output

@@ -164,3 +164,22 @@ def test_path_fingerprint_tracks_folder_contents(tmp_path: Path):
     (d / "b").write_text("2")
     assert path_fingerprint(d) != fp
     assert path_fingerprint(tmp_path / "missing") == "missing"
+
+
+def test_atomic_writes_get_the_umask_mode_not_0600(tmp_path: Path):
+    p = tmp_path / "shared.json"
+    atomic_write_json(p, {"x": 1})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert p.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_dangling_link_in_an_input_folder_does_not_crash_fingerprinting(tmp_path: Path):
+    d = tmp_path / "videos"
+    d.mkdir()
+    (d / "ok.mp4").write_bytes(b"x")
+    (d / "gone.mp4").symlink_to(tmp_path / "nowhere.mp4")
+    fp = path_fingerprint(d)
+    assert fp != "missing" and fp == path_fingerprint(d)
+    run = RunDir(tmp_path / "run")
+    assert not execute_stage(run, "demo", Cfg(), {"videos": d}, _writer).skipped

@@ -18,6 +18,8 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
     from geoworld_cli.errors import RunError
     from geoworld_cli.run.rundir import STAGES, RunDir
 
+    if run.exists() and not run.is_dir():
+        raise RunError(f"run directory {run} exists but is not a folder")
     if not run.is_dir():
         raise RunError(f"run directory {run} does not exist (pass --run DIR or set GEOWORLD_RUN)")
     rd = RunDir(run, create=False)

@@ -32,8 +32,12 @@ def path_fingerprint(path: str | os.PathLike[str]) -> str:
             if name.startswith("."):
                 continue
             p = Path(root, name)
-            st = p.stat()
             rel = p.relative_to(path).as_posix()
+            try:
+                st = p.stat()
+            except OSError:  # a dangling link or an unreadable file: the stage reports it
+                h.update(f"{rel}:unreadable\n".encode())
+                continue
             h.update(f"{rel}:{st.st_size}:{st.st_mtime_ns}\n".encode())
     return h.hexdigest()[:16]
 

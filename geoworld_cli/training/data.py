@@ -254,7 +254,20 @@ def build_training_data(
             f"none of the {len(videos)} training videos has features for a whole window "
             f"(dropped {dropped}); check extract/failures.parquet",
         )
-    train_ids, val_ids = split_train_val(with_windows, val_fraction, seed)
+    # Split all training videos, not only those with a window of this stage's length: SFT and
+    # GRL (same seed) then hold out the same videos, so GRL never validates on SFT's data.
+    all_ids = sorted(v.video_id for v in videos)
+    train_all, val_all = split_train_val(all_ids, val_fraction, seed)
+    has_window = set(with_windows)
+    train_ids = [v for v in train_all if v in has_window]
+    val_ids = [v for v in val_all if v in has_window]
+    if not train_ids:
+        raise DataError(
+            store.root,
+            None,
+            f"after holding out {len(val_all)} of {len(all_ids)} training videos for "
+            "validation, no training video has a whole window; lower --val-fraction",
+        )
     val_set = set(val_ids)
     train_w = [w for w in kept if w.video_id not in val_set]
     val_w = [w for w in kept if w.video_id in val_set]

@@ -735,7 +735,13 @@ class Trainer:
             for batch, weight in self.objective.validation(
                 self.s.batch_size, self.dist.rank, self.dist.world_size, self.device
             ):
-                loss, _ = self.objective.loss(model, batch)
+                try:
+                    loss, _ = self.objective.loss(model, batch)
+                except FloatingPointError as e:
+                    raise NonFiniteError(
+                        f"non-finite validation loss at step {self.step} ({e}); check the "
+                        "extract's features for NaN/inf"
+                    ) from None
                 total[0] += float(loss) * weight
                 total[1] += weight
         model.train(was_training)

@@ -342,3 +342,28 @@ def test_cli_plan_json_table_and_errors(tmp_path, base):
     assert bad.exit_code == 2 and "elites" in bad.output
     bad = runner.invoke(app, [*args, "--method", "random", "--checkpoint", "sft"])
     assert bad.exit_code == 2 and "uses no world model" in bad.output
+
+
+def test_task_vocabulary_uses_training_annotations_only():
+    from pathlib import Path
+
+    from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
+    from geoworld_cli.planning.planner import task_vocabulary
+
+    def video(vid, task, actions, split):
+        segs = [Segment(step=a + 1, action=a, start=i, end=i + 0.5) for i, a in enumerate(actions)]
+        return Video(vid, task, segs, split=split)
+
+    ds = ProcedureDataset(
+        name="synthetic",
+        root=Path("."),
+        tasks={"A": Task("A", "a", []), "B": Task("B", "b", [])},
+        vocabulary=["s0", "s1", "s2", "s3"],
+        vocabulary_name="merged",
+        videos={
+            "v1": video("v1", "A", [0, 1], "train"),
+            "v2": video("v2", "A", [3], "test"),  # a test-only step never becomes a candidate
+            "v3": video("v3", "B", [2], "test"),  # no training video: the whole vocabulary
+        },
+    )
+    assert task_vocabulary(ds) == {"A": [0, 1], "B": [0, 1, 2, 3]}

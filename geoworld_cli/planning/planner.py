@@ -293,11 +293,18 @@ def check_model(model, path: Path, store, num_actions: int, horizon: int) -> Non
 
 
 def task_vocabulary(ds) -> dict[str, list[int]]:
-    """Task id -> sorted step classes annotated in any video of the task."""
+    """Task id -> sorted step classes annotated in the task's TRAINING videos.
+
+    Test annotations never enter the candidate set; a task without training videos (PDPP's
+    COIN split has 13) gets the whole vocabulary.
+    """
     vocab: dict[str, set[int]] = {}
     for v in ds.videos.values():
-        vocab.setdefault(v.task_id, set()).update(s.action for s in v.segments)
-    return {t: sorted(a) for t, a in vocab.items()}
+        steps = vocab.setdefault(v.task_id, set())
+        if v.split == "train":
+            steps.update(s.action for s in v.segments)
+    everything = list(range(len(ds.vocabulary)))
+    return {t: sorted(a) if a else everything for t, a in vocab.items()}
 
 
 def episodes_for(store, ds, horizon: int, convention: str, split: str) -> tuple[list, int]:

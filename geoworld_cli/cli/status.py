@@ -49,8 +49,12 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         console.print(f"run [bold]{run}[/]: no stage has run yet")
         return
     table = Table(title=f"run {run}")
-    for col in ("stage", "state", "started", "duration", "config", "detail"):
-        table.add_column(col)
+    table.add_column("stage", no_wrap=True)
+    table.add_column("state", no_wrap=True)
+    table.add_column("started (UTC)", no_wrap=True)
+    table.add_column("duration", justify="right", no_wrap=True)
+    table.add_column("config", no_wrap=True)
+    table.add_column("detail")
     colours = {"up to date": "green", "stale": "yellow", "failed": "red", "running": "cyan"}
     for r in rows:
         colour = colours.get(r["state"], "magenta")
@@ -58,9 +62,9 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         table.add_row(
             r["stage"],
             f"[{colour}]{r['state']}[/]",
-            r["started_at"] or "-",
+            (r["started_at"] or "-")[5:19].replace("T", " ") or "-",
             dur,
-            r["config_hash"] or "-",
+            (r["config_hash"] or "-")[:8],
             r["detail"][:80],
         )
     console.print(table)

@@ -19,7 +19,7 @@ def ball64(c: float, **kw) -> PoincareBall:
 
 
 def c_used(ball: PoincareBall) -> float:
-    """The curvature the module computes with (log_c is stored in float32)."""
+    """The curvature the module computes with (exp of its float64 log_c)."""
     return float(ball.log_c.double().exp())
 
 
@@ -338,3 +338,24 @@ def test_invalid_curvature_is_a_config_error():
     with pytest.raises(ConfigError, match="'hyperbolic' or 'euclidean'"):
         make_geometry("spherical")
     assert isinstance(make_geometry("hyperbolic", c=2.0), PoincareBall)
+
+
+@pytest.mark.parametrize("c", [0.1, 0.3, 1.7, 10.0])
+@pytest.mark.parametrize("learnable", [False, True])
+def test_float64_maps_use_the_exact_curvature(c, learnable):
+    """Float64 maps match a float64 closed form with the *nominal* c to ~1e-13 (a float32 log c
+    would leave them only float32-accurate: 1e-7 off at c = 0.1)."""
+    ball = PoincareBall(c=c, learnable=learnable, c_min=0.1, c_max=10.0)
+    gen = torch.Generator().manual_seed(3)
+    v = torch.randn(50, 6, generator=gen, dtype=torch.float64) * 0.9 / math.sqrt(c)
+    vn = v.norm(dim=-1, keepdim=True).numpy()
+    want = np.tanh(math.sqrt(c) * vn) * v.numpy() / (math.sqrt(c) * vn)
+    x = ball.expmap0(v)
+    np.testing.assert_allclose(x.detach().numpy(), want, rtol=1e-13, atol=0)
+    xn = np.linalg.norm(want, axis=-1, keepdims=True)
+    back = np.arctanh(math.sqrt(c) * xn) * want / (math.sqrt(c) * xn)
+    got = ball.logmap0(torch.from_numpy(want)).detach().numpy()
+    np.testing.assert_allclose(got, back, rtol=1e-12, atol=0)
+    # float32 callers still compute in float32
+    assert ball.expmap0(v.float()).dtype == torch.float32
+    assert float(ball.c.detach()) == pytest.approx(c, rel=1e-15)

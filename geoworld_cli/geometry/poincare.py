@@ -3,7 +3,8 @@
 Formulas and constants follow ``shared/notes/hyperbolic.md`` §5: the asinh form of the distance
 (accurate for close pairs and near the boundary), tangent-space clipping before ``expmap0``,
 projection to maxnorm = (1 - eps)/sqrt(c) with eps = 4e-3 (float32) / 1e-5 (float64), and a
-log-space curvature that :meth:`PoincareBall.clamp_` keeps in [c_min, c_max] *in place* after
+log-space curvature (held in float64, so float64 maps match a float64 reference to ~1e-15
+whatever c is, while float32 maps see c rounded once) that :meth:`PoincareBall.clamp_` keeps in [c_min, c_max] *in place* after
 each optimiser step (a clamp inside forward would zero its gradient).
 
 All maps work over the last dimension and broadcast over the leading ones. Computation runs
@@ -89,7 +90,10 @@ class PoincareBall(nn.Module):
             )
         if not clip_r > 0:
             raise ConfigError(f"clip_r: expected a positive number, got {clip_r}")
-        log_c = torch.tensor(math.log(c), dtype=torch.float32)
+        # float64 storage: a float32 log c would make float64 maps only float32-accurate
+        # (c = 0.1 held as float32 log c is off by ~1e-8 relative); float32 callers get c
+        # rounded once to float32, so training arithmetic is unchanged.
+        log_c = torch.tensor(math.log(c), dtype=torch.float64)
         if learnable:
             self.log_c = nn.Parameter(log_c)
         else:
@@ -113,8 +117,8 @@ class PoincareBall(nn.Module):
         self.log_c.clamp_(math.log(self.c_min), math.log(self.c_max))
 
     def _c(self, like: Tensor) -> Tensor:
-        # exp in the working dtype, so float64 callers get c to float64 accuracy from log_c.
-        return self.log_c.to(device=like.device, dtype=like.dtype).exp()
+        """c in the working dtype of ``like``: exp of the float64 log c, then cast."""
+        return self.log_c.to(device=like.device).exp().to(like.dtype)
 
     # ------------------------------------------------------------------ maps
     def project(self, x: Tensor) -> Tensor:

@@ -225,7 +225,29 @@ def test_euclidean_head_adds_and_energy_is_mean_l1():
     model = make_model(geometry="euclidean")
     s, w = torch.randn(4, 8, dtype=torch.float64), torch.randn(4, 8, dtype=torch.float64)
     torch.testing.assert_close(model.next_state(s, w), s + w)
-    torch.testing.assert_close(model.energy(s, w), (s - w).abs().mean(-1))
+    S = model.config.state_dim
+    # mean L1, scale-matched to the ball's flat limit 2|x - y|_2: sqrt(2π·S)
+    want = (s - w).abs().mean(-1) * math.sqrt(2 * math.pi * S)
+    torch.testing.assert_close(model.energy(s, w), want)
+    unscaled = make_model(geometry="euclidean", match_scale=False)
+    torch.testing.assert_close(unscaled.energy(s, w), (s - w).abs().mean(-1))
+
+
+def test_matched_euclidean_scale_equals_the_ball_near_the_origin():
+    """For small isotropic differences the matched mean-L1 distance has the magnitude of the
+    Poincaré distance (whose flat limit is 2|x - y|_2): ratio -> 1 over many pairs."""
+    from geoworld_cli.geometry import Euclidean, PoincareBall
+    from geoworld_cli.geometry.euclidean import matched_scale
+
+    S = 64
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(4000, S, generator=gen, dtype=torch.float64) * 1e-3
+    y = torch.randn(4000, S, generator=gen, dtype=torch.float64) * 1e-3
+    ball = PoincareBall(c=1.0).double()
+    flat = Euclidean("l1", matched_scale("l1", S))
+    ratio = float(flat.dist(x, y).mean() / ball.dist(x, y).mean())
+    assert abs(ratio - 1) < 0.02
+    assert abs(float(Euclidean("l1").dist(x, y).mean() / ball.dist(x, y).mean()) - 1) > 0.9
 
 
 def test_rollout_checks_horizon_and_action_ids():

@@ -84,7 +84,20 @@ def plan(
         ),
     ] = None,
     split: Annotated[
-        str | None, typer.Option("--split", help="Episodes of this split label (test).")
+        str | None,
+        typer.Option(
+            "--split",
+            help="Episodes to plan: test (the default), or val = the training videos that sft "
+            "and grl held out (choose every setting on val; plan test once, at the end).",
+        ),
+    ] = None,
+    val_fraction: Annotated[
+        float | None,
+        typer.Option("--val-fraction", help="With --split val: the training stages' value (0.1)."),
+    ] = None,
+    val_seed: Annotated[
+        int | None,
+        typer.Option("--val-seed", help="With --split val: the training stages' value (0)."),
     ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of CEM and random (0).")] = None,
     max_batch: Annotated[
@@ -203,6 +216,8 @@ def plan(
                     alpha=alpha,
                     restrict_to_task=restrict_to_task,
                     split=split,
+                    val_fraction=val_fraction,
+                    val_seed=val_seed,
                     seed=seed,
                     max_batch=max_batch,
                     convention=convention,

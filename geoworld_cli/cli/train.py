@@ -64,7 +64,15 @@ MaxStepsOpt = Annotated[
     ),
 ]
 SeedOpt = Annotated[
-    int | None, typer.Option("--seed", help="Seed of initialisation, sampling and the val split.")
+    int | None, typer.Option("--seed", help="Seed of initialisation and batch sampling.")
+]
+ValSeedOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--val-seed",
+        help="Seed of the held-out validation videos (the same for every --seed, so runs of "
+        "all seeds validate, and `geoworld plan --split val` plans, on the same videos).",
+    ),
 ]
 ValFracOpt = Annotated[
     float | None,
@@ -233,6 +241,15 @@ def sft(
     progress: ProgressOpt = True,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    objective: Annotated[
+        str | None,
+        typer.Option(
+            "--objective",
+            help="paper (fixed exp0 projection, only c learnable, non-contrastive) or "
+            "anticollapse (trainable projection + InfoNCE terms; the default).",
+        ),
+    ] = None,
+    val_seed: ValSeedOpt = None,
 ) -> None:
     """Supervised fine-tuning (teacher forcing + 2-step rollout) on the run's features.
 
@@ -248,6 +265,8 @@ def sft(
         SFTConfig,
         recipe_section(recipe, "sft", source),
         _common(
+            objective=objective,
+            val_seed=val_seed,
             geometry=geometry,
             preset=preset,
             lam=lam,
@@ -345,6 +364,15 @@ def grl(
     progress: ProgressOpt = True,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    objective: Annotated[
+        str | None,
+        typer.Option(
+            "--objective",
+            help="paper (predictor only, non-contrastive) or anticollapse; default: the "
+            "objective of the SFT checkpoint.",
+        ),
+    ] = None,
+    val_seed: ValSeedOpt = None,
 ) -> None:
     """Geometric RL: refine the SFT model with discounted rollout distances + triangle term.
 
@@ -359,6 +387,8 @@ def grl(
         GRLConfig,
         recipe_section(recipe, "grl", source),
         _common(
+            objective=objective,
+            val_seed=val_seed,
             gamma=gamma,
             beta=beta,
             triangle=triangle,

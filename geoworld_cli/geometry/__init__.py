@@ -18,10 +18,11 @@ __all__ = [
 def make_geometry(kind: str, c: float = 1.0, learnable: bool = True, **kwargs):
     """``"hyperbolic"`` -> PoincareBall(c, learnable, **kwargs); ``"euclidean"`` -> Euclidean.
 
-    For ``"euclidean"`` only the ``distance`` keyword ("l1" default, or "l2") is used.
+    For ``"euclidean"`` only the ``distance`` ("l1" default, or "l2") and ``scale`` (default 1)
+    keywords are used.
     """
     if kind == "hyperbolic":
         return PoincareBall(c=c, learnable=learnable, **kwargs)
     if kind == "euclidean":
-        return Euclidean(kwargs.get("distance", "l1"))
+        return Euclidean(kwargs.get("distance", "l1"), kwargs.get("scale", 1.0))
     raise ConfigError(f"geometry: expected 'hyperbolic' or 'euclidean', got {kind!r}")

@@ -2,11 +2,22 @@
 
 ``distance="l1"`` is the V-JEPA 2 energy: the *mean* absolute difference over the last dim;
 ``"l2"`` is the ordinary Euclidean norm. Training and planning code never branch on the space.
+
+``scale`` multiplies every distance. The world model sets it with :func:`matched_scale` so that
+the baseline's energy has the magnitude of the ball's: near the origin the Poincaré distance
+is 2|x - y|_2 (its flat limit), while the mean L1 of an isotropic difference of per-dimension
+std σ is σ·sqrt(2/π) against 2σ·sqrt(S) for 2|·|_2. Without it the Euclidean regression terms
+are ~sqrt(2πS) times smaller than the hyperbolic ones (20× at S = 64), and under the same
+weights, temperature and gradient clip the two geometries would train on different
+objectives. A constant scale changes no plan (CEM's argmin and the relative step prior are
+scale-free).
 """
 
 from __future__ import annotations
 
 from typing import Literal
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -14,19 +25,29 @@ from torch import Tensor, nn
 from geoworld_cli.errors import ConfigError
 
 
-class Euclidean(nn.Module):
-    """Flat space: ``dist`` is mean |x - y| ("l1", the V-JEPA 2 energy) or |x - y|_2 ("l2")."""
+def matched_scale(distance: str, dim: int) -> float:
+    """The scale that gives ``distance`` over ``dim`` dims the magnitude of the ball's flat limit
+    2|x - y|_2 for isotropic differences: sqrt(2π·dim) for mean L1, 2 for L2."""
+    return math.sqrt(2 * math.pi * dim) if distance == "l1" else 2.0
 
-    def __init__(self, distance: Literal["l1", "l2"] = "l1"):
+
+class Euclidean(nn.Module):
+    """Flat space: ``dist`` is scale · mean |x - y| ("l1", the V-JEPA 2 energy up to a constant)
+    or scale · |x - y|_2 ("l2"); ``scale`` (default 1) is a fixed positive constant."""
+
+    def __init__(self, distance: Literal["l1", "l2"] = "l1", scale: float = 1.0):
         super().__init__()
         if distance not in ("l1", "l2"):
             raise ConfigError(f"distance: expected 'l1' or 'l2', got {distance!r}")
+        if not (math.isfinite(scale) and scale > 0):
+            raise ConfigError(f"scale: expected a finite number > 0, got {scale!r}")
         self.distance = distance
+        self.scale = float(scale)
         self.learnable = False
         self.name = "euclidean"
 
     def extra_repr(self) -> str:
-        return f"distance={self.distance}"
+        return f"distance={self.distance}, scale={self.scale:.4g}"
 
     @property
     def c(self) -> Tensor:
@@ -58,19 +79,23 @@ class Euclidean(nn.Module):
         return y - x
 
     def dist(self, x: Tensor, y: Tensor) -> Tensor:
-        """(..., D), (..., D) -> (...): mean |x - y| (l1) or |x - y|_2 (l2)."""
+        """(..., D), (..., D) -> (...): scale · mean |x - y| (l1) or scale · |x - y|_2 (l2)."""
         diff = x - y
         if self.distance == "l1":
-            return diff.abs().mean(-1)
-        sq = (diff * diff).sum(-1)
-        zero = sq == 0  # sqrt'(0) is infinite: keep the gradient at x == y finite (0)
-        return torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
+            d = diff.abs().mean(-1)
+        else:
+            sq = (diff * diff).sum(-1)
+            zero = sq == 0  # sqrt'(0) is infinite: keep the gradient at x == y finite (0)
+            d = torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
+        return d if self.scale == 1.0 else d * self.scale
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
         """(..., n, D), (..., m, D) -> (..., n, m)."""
         if self.distance == "l1":
-            return torch.cdist(x, y, p=1) / x.shape[-1]
-        return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+            d = torch.cdist(x, y, p=1) / x.shape[-1]
+        else:
+            d = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+        return d if self.scale == 1.0 else d * self.scale
 
     def dist0(self, x: Tensor) -> Tensor:
         """(..., D) -> (...): distance to the origin."""

@@ -66,7 +66,8 @@ def load_world_model(path: str | Path, map_location: str | torch.device = "cpu")
                 f"{path}: tensor '{key}' has shape {tuple(tensors[key].shape)}, but the model "
                 f"config implies {tuple(ref.shape)}"
             )
-    model = WorldModel(config).to(tensors["projection.linear.weight"].dtype)
+    dtype = next(t.dtype for k, t in tensors.items() if k.startswith("predictor."))
+    model = WorldModel(config).to(dtype)
     model.load_state_dict(tensors, strict=True)
     return model.to(map_location)
 

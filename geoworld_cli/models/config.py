@@ -56,6 +56,13 @@ class ModelConfig:
             state; ``"expmap0"`` — ŝ_{t+1} = expmap0(v), an absolute prediction.
         dropout: dropout in attention and residual branches (training only).
         ema_decay: decay of the EMA target projection (1.0 freezes the targets).
+        projection: ``"learned"`` — LayerNorm → Linear → × α → exp₀ (trainable); ``"fixed"``
+            — the paper's exp₀ of the normalised frozen feature, only c learnable
+            (``state_dim`` must then equal ``feature_dim``; ``models/projection.py``).
+        match_scale: Euclidean only: multiply the mean-L1 energy by sqrt(2π·S) so that it has
+            the magnitude of the ball's distance (``geometry/euclidean.py``
+            ``matched_scale``); False is V-JEPA 2's unscaled mean L1. Plans do not depend on
+            it; the balance of the loss terms and the gradient clip do.
     """
 
     preset: PresetName = "tiny"
@@ -78,6 +85,8 @@ class ModelConfig:
     head: Literal["geodesic", "expmap0"] = "geodesic"
     dropout: float = 0.0
     ema_decay: float = 0.99
+    projection: Literal["learned", "fixed"] = "learned"
+    match_scale: bool = True
 
     def __post_init__(self) -> None:
         sizes = PRESETS.get(self.preset)
@@ -128,10 +137,23 @@ class ModelConfig:
         check(self.head in ("geodesic", "expmap0"), "head", self.head, "'geodesic' or 'expmap0'")
         check(0 <= self.dropout < 1, "dropout", self.dropout, "a number in [0, 1)")
         check(0 <= self.ema_decay <= 1, "ema_decay", self.ema_decay, "a number in [0, 1]")
+        check(
+            self.projection in ("learned", "fixed"),
+            "projection",
+            self.projection,
+            "'learned' or 'fixed'",
+        )
         if self.num_actions > 0 and self.action_dim > 0:
             raise ConfigError(
                 f"invalid action_dim = {self.action_dim}: expected 0 with discrete actions "
                 f"(num_actions = {self.num_actions}); set one of the two"
+            )
+        if complete and self.projection == "fixed":
+            check(
+                self.state_dim == self.feature_dim,
+                "state_dim",
+                self.state_dim,
+                f"feature_dim = {self.feature_dim} (a fixed projection keeps the feature space)",
             )
         if complete:
             check(

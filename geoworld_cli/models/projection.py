@@ -9,6 +9,13 @@ Linear initialised at std D_enc^(-1/2) a layer-normed feature maps to a tangent 
 sqrt(c)·|v| <= clip_r and mapped with ``expmap0``; with the Euclidean geometry both are identities,
 so the same module is the V-JEPA 2 baseline's (normalised, linearly projected) latent.
 
+``fixed=True`` is the paper's H-JEPA projection: exp₀ of the frozen feature itself, with only
+the curvature learnable. Its one operation before the map is a fixed, non-trained
+normalisation: LayerNorm without affine parameters (per-vector zero mean, unit variance), times
+D_enc^(-1/2), so every tangent vector has norm ~1 whatever the encoder's feature scale (raw
+V-JEPA 2 features have norm ~30 and would all land on the boundary). The state dimension is
+then D_enc.
+
 The geometry (which owns the learnable curvature) is *shared* with the world model and is not
 registered as a submodule here: one ``log_c`` parameter, one state-dict key.
 """
@@ -22,27 +29,39 @@ from torch import Tensor, nn
 
 
 class HJEPAProjection(nn.Module):
-    """Trainable light projection onto the geometry's space.
+    """Light projection onto the geometry's space: trainable, or the paper's fixed exp₀.
 
     Args:
         feature_dim: D_enc, the frozen-encoder feature dimension.
-        state_dim: S, the latent dimension.
+        state_dim: S, the latent dimension (must equal D_enc when ``fixed``).
         geometry: a ``PoincareBall`` or ``Euclidean`` (held by reference, not registered).
+        fixed: no trainable parameter: tangent = LayerNorm(f, no affine) · D_enc^(-1/2).
     """
 
-    def __init__(self, feature_dim: int, state_dim: int, geometry: nn.Module):
+    def __init__(self, feature_dim: int, state_dim: int, geometry: nn.Module, fixed=False):
         super().__init__()
-        self.norm = nn.LayerNorm(feature_dim)
+        if fixed and state_dim != feature_dim:
+            raise ValueError(
+                f"a fixed projection keeps D_enc: state_dim {state_dim} != {feature_dim}"
+            )
+        self.fixed = bool(fixed)
+        self.norm = nn.LayerNorm(feature_dim, elementwise_affine=not fixed)
+        object.__setattr__(self, "geometry", geometry)  # shared, deliberately unregistered
+        if fixed:
+            self.linear = None
+            self.register_buffer("log_alpha", torch.tensor(-0.5 * math.log(feature_dim)))
+            return
         self.linear = nn.Linear(feature_dim, state_dim)
         self.log_alpha = nn.Parameter(torch.tensor(-0.5 * math.log(state_dim)))
-        object.__setattr__(self, "geometry", geometry)  # shared, deliberately unregistered
         nn.init.normal_(self.linear.weight, std=feature_dim**-0.5)
         nn.init.zeros_(self.linear.bias)
 
     def tangent(self, features: Tensor) -> Tensor:
         """(..., D_enc) -> (..., S): the clipped tangent vector at the origin (before expmap0)."""
-        v = self.linear(self.norm(features)) * self.log_alpha.exp()
-        return self.geometry.clip_tangent(v)
+        v = self.norm(features)
+        if self.linear is not None:
+            v = self.linear(v)
+        return self.geometry.clip_tangent(v * self.log_alpha.exp())
 
     def forward(self, features: Tensor) -> Tensor:
         """(..., D_enc) -> (..., S): points of the latent space (inside the ball)."""

@@ -14,7 +14,8 @@ points of the geometry (inside the Poincaré ball, or plain vectors for Euclidea
   2|w_t| wherever s_t is (w is clipped like the projection's tangents). Euclidean:
   ŝ_{t+1} = s_t + w_t. The ``expmap0`` head predicts ŝ_{t+1} = expmap0(clip(w_t)) directly.
 * ``energy(states, goal)`` is the geometry's distance (geodesic on the ball, mean L1 for
-  Euclidean): what CEM minimises and what the losses regress.
+  Euclidean, times sqrt(2π·S) when ``match_scale`` so both have one magnitude): what CEM
+  minimises and what the losses regress.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from geoworld_cli.geometry import make_geometry
+from geoworld_cli.geometry.euclidean import matched_scale
 from geoworld_cli.models.config import ModelConfig
 from geoworld_cli.models.predictor import ACPredictor, KVCache
 from geoworld_cli.models.projection import HJEPAProjection
@@ -43,12 +45,17 @@ class WorldModel(nn.Module):
         kwargs = {}
         if config.geometry == "hyperbolic":
             kwargs = {"c_min": config.c_min, "c_max": config.c_max, "clip_r": config.clip_r}
+        elif config.match_scale:
+            kwargs = {"scale": matched_scale("l1", config.state_dim)}
         self.geometry = make_geometry(
             config.geometry, c=config.curvature, learnable=config.learn_curvature, **kwargs
         )
-        self.projection = HJEPAProjection(config.feature_dim, config.state_dim, self.geometry)
+        fixed = config.projection == "fixed"
+        self.projection = HJEPAProjection(
+            config.feature_dim, config.state_dim, self.geometry, fixed
+        )
         self.target_projection = HJEPAProjection(
-            config.feature_dim, config.state_dim, self.geometry
+            config.feature_dim, config.state_dim, self.geometry, fixed
         )
         self.target_projection.load_state_dict(self.projection.state_dict())
         self.target_projection.requires_grad_(False)

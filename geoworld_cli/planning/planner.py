@@ -97,6 +97,8 @@ class PlanConfig:
     restrict_to_task: bool = False
     split: str = "test"
     seed: int = 0
+    val_fraction: float = 0.1
+    val_seed: int = 0
     max_batch: int = 4096
     convention: Literal["pdpp", "p3iv", "schema", "plain"] = "pdpp"
     device: str = "cpu"
@@ -156,6 +158,12 @@ class PlanConfig:
         check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
         check(bool(self.split), "split", self.split, "a split label such as 'test'")
         check(
+            0 < self.val_fraction < 1,
+            "val_fraction",
+            self.val_fraction,
+            "a number in (0, 1) (the training stages' --val-fraction)",
+        )
+        check(
             math.isfinite(self.prior_weight) and self.prior_weight >= 0,
             "prior_weight",
             self.prior_weight,
@@ -204,6 +212,8 @@ class PlanConfig:
     def stage_config(self, horizon: int) -> dict[str, Any]:
         """The values that determine the plans of one horizon (what the stage hashes)."""
         keep = {"method", "checkpoint", "restrict_to_task", "split", "seed", "convention"}
+        if self.split == "val":  # without it the config (and its hash) is as before
+            keep |= {"val_fraction", "val_seed"}
         if self.method == "cem":
             keep |= {"samples", "elites", "iterations", "smoothing", "alpha", "goal_projection"}
             keep |= {"precision"}
@@ -305,6 +315,32 @@ def task_vocabulary(ds) -> dict[str, list[int]]:
             steps.update(s.action for s in v.segments)
     everything = list(range(len(ds.vocabulary)))
     return {t: sorted(a) if a else everything for t, a in vocab.items()}
+
+
+def validation_dataset(ds, cfg: PlanConfig, checkpoint: Path | None):
+    """``ds`` with the held-out training videos labelled "val" (``training/data.py``
+    ``validation_view``); ConfigError when the checkpoint's training held out other videos."""
+    from geoworld_cli.training.data import validation_view
+
+    view, val_ids = validation_view(ds, cfg.val_fraction, cfg.val_seed)
+    if checkpoint is not None:
+        try:
+            recorded = json.loads((checkpoint.parent / "summary.json").read_text())
+        except (OSError, ValueError):
+            recorded = {}
+        trained = recorded.get("val_video_ids") if isinstance(recorded, dict) else None
+        if trained is None:
+            raise ConfigError(
+                f"{checkpoint}: this checkpoint does not record its held-out videos (trained "
+                "before `--split val` existed); retrain it to plan validation episodes"
+            )
+        if sorted(trained) != sorted(val_ids):
+            raise ConfigError(
+                f"{checkpoint}: the checkpoint was validated on other held-out videos than "
+                f"--val-fraction {cfg.val_fraction} --val-seed {cfg.val_seed} give; pass the "
+                "training stages' values"
+            )
+    return view
 
 
 def episodes_for(store, ds, horizon: int, convention: str, split: str) -> tuple[list, int]:
@@ -510,6 +546,8 @@ def _plan_horizon(
     t_start = time.perf_counter()
     store = FeatureStore.open(inputs["extract"])
     ds = store.dataset()
+    if cfg.split == "val":
+        ds = validation_dataset(ds, cfg, inputs.get("checkpoint"))
     episodes, dropped = episodes_for(store, ds, horizon, cfg.convention, cfg.split)
     if not episodes:
         raise DataError(

@@ -32,6 +32,8 @@ from geoworld_cli.errors import DataError
 from geoworld_cli.training.losses import Batch
 
 TRAIN_SPLIT = "train"
+#: The label :func:`validation_view` gives the held-out training videos.
+VAL_SPLIT = "val"
 
 
 def split_train_val(
@@ -223,6 +225,29 @@ def training_videos(ds: ProcedureDataset, source: object = "<dataset>") -> list[
             "(e.g. --split pdpp)",
         )
     return videos
+
+
+def validation_view(
+    ds: ProcedureDataset, val_fraction: float, val_seed: int
+) -> tuple[ProcedureDataset, list[str]]:
+    """A copy of ``ds`` whose held-out training videos carry the split label ``"val"``.
+
+    The held-out videos are exactly the ones ``sft`` and ``grl`` validate on with the same
+    ``val_fraction`` and ``val_seed`` (:func:`split_train_val` over :func:`training_videos`).
+    Everything that reads the ``"train"`` label then leaves them out — the retrieval
+    database, the step prior, the task vocabulary — so planning ``"val"`` episodes touches no
+    test video and sees no held-out video as training data. Returns (view, val video ids).
+    """
+    import dataclasses
+
+    all_ids = sorted(v.video_id for v in training_videos(ds, getattr(ds, "root", "<dataset>")))
+    _, val_ids = split_train_val(all_ids, val_fraction, val_seed)
+    held = set(val_ids)
+    videos = {
+        vid: dataclasses.replace(v, split=VAL_SPLIT) if vid in held else v
+        for vid, v in ds.videos.items()
+    }
+    return dataclasses.replace(ds, videos=videos), val_ids
 
 
 def build_training_data(

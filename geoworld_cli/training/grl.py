@@ -20,13 +20,18 @@ from geoworld_cli.config import check
 from geoworld_cli.errors import RunError
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
-from geoworld_cli.training.losses import AntiCollapse, Batch, grl_loss
+from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, grl_terms
+from geoworld_cli.training.objectives import (
+    ObjectiveName,
+    anti_collapse_for,
+    check_objective,
+    freeze_for_grl,
+)
 from geoworld_cli.training.trainer import (
     MODEL_FILE,
     DistContext,
     Trainer,
     TrainingStageResult,
-    anti_collapse_from,
     init_distributed,
     resume_key,
     run_stage_on_ranks,
@@ -43,21 +48,24 @@ STAGE = "grl"
 class GRLConfig:
     """Settings of ``geoworld grl`` (recipe table ``[grl]``).
 
+    Objective: ``objective`` "paper" (predictor only, non-contrastive) or "anticollapse"
+    (``training/objectives.py``); None = the objective the SFT checkpoint was trained with.
     Loss: discount ``gamma``, triangle weight ``beta``, ``triangle`` = "slack" (geodesic slack,
     the default) or "hinge" (the paper's literal form, identically 0 for a metric; kept for the
     ablation); anti-collapse terms as in SFT. Data: episodes of ``min_horizon..horizon`` steps.
     The optimiser/schedule/loop fields mean what they mean for :class:`SFTConfig`.
     """
 
+    objective: ObjectiveName | None = None
     gamma: float = 0.99
     beta: float = 0.1
     triangle: Literal["slack", "hinge"] = "slack"
     horizon: int = 6
     min_horizon: int = 1
-    predictive_weight: float = AntiCollapse.predictive_weight
-    instance_weight: float = AntiCollapse.instance_weight
+    predictive_weight: float | None = None
+    instance_weight: float | None = None
     temperature: float = AntiCollapse.temperature
-    variance_weight: float = AntiCollapse.variance_weight
+    variance_weight: float | None = None
     variance_floor: float = AntiCollapse.variance_floor
     lr: float = 2e-4
     start_lr: float = 5e-5
@@ -68,6 +76,7 @@ class GRLConfig:
     batch_size: int = 64
     max_steps: int | None = None
     seed: int = 0
+    val_seed: int = 0
     val_fraction: float = 0.1
     checkpoint_every: int = 200
     log_every: int = 10
@@ -78,6 +87,8 @@ class GRLConfig:
     nonfinite_retries: int = 0
 
     def validate(self) -> None:
+        if self.objective is not None:
+            check_objective(self.objective)
         validate_common(self)
         check(0 < self.gamma <= 1, "gamma", self.gamma, "a number in (0, 1]")
         check(self.beta >= 0, "beta", self.beta, "a number >= 0")
@@ -88,20 +99,20 @@ class GRLConfig:
             self.min_horizon,
             f"an integer in [1, horizon = {self.horizon}]",
         )
-        self.anti_collapse().validate()
+        self.anti_collapse(self.objective or "anticollapse")
 
-    def anti_collapse(self) -> AntiCollapse:
-        return anti_collapse_from(self)
+    def anti_collapse(self, objective: str) -> AntiCollapse:
+        return anti_collapse_for(self, objective)
 
 
 class GRLResult(TrainingStageResult):
     """Result of :func:`run_grl` (see :class:`TrainingStageResult`)."""
 
 
-def _grl_step_loss(model, batch: Batch, gamma: float, beta: float, triangle: str, reg):
+def _grl_step_terms(model, batch: Batch, gamma: float, beta: float, triangle: str, reg):
     s1 = model.encode(batch.features[:, 0])
     targets = model.encode_target(batch.features[:, 1:])
-    return grl_loss(
+    return grl_terms(
         model,
         s1,
         batch.actions,
@@ -115,13 +126,18 @@ def _grl_step_loss(model, batch: Batch, gamma: float, beta: float, triangle: str
     )
 
 
+def _grl_step_loss(model, batch: Batch, gamma: float, beta: float, triangle: str, reg):
+    terms = _grl_step_terms(model, batch, gamma, beta, triangle, reg)
+    return terms.total, terms.logs
+
+
 class GRLObjective:
     """Training episodes under the GRL loss."""
 
-    def __init__(self, data, cfg: GRLConfig):
+    def __init__(self, data, cfg: GRLConfig, objective: str):
         self.data = data
         self.cfg = cfg
-        self.reg = cfg.anti_collapse()
+        self.reg = cfg.anti_collapse(objective)
         self.num_train_items = len(data.train)
 
     def sample(self, generator, global_batch, rank, world, device) -> Batch:
@@ -130,6 +146,11 @@ class GRLObjective:
     def loss(self, model, batch: Batch):
         c = self.cfg
         return model(_grl_step_loss, batch, c.gamma, c.beta, c.triangle, self.reg)
+
+    def terms(self, model, batch: Batch) -> LossTerms:
+        """The loss split in prediction and regulariser parts (``pred_grad_share``)."""
+        c = self.cfg
+        return _grl_step_terms(model, batch, c.gamma, c.beta, c.triangle, self.reg)
 
     def validation(self, batch_size, rank, world, device):
         return self.data.val.batches(batch_size, rank, world, device)
@@ -141,6 +162,19 @@ def sft_checkpoint(run: RunDir) -> Path:
     if not path.is_file():
         raise RunError(f"{path}: the SFT checkpoint is missing; rerun `geoworld sft --force`")
     return path
+
+
+def sft_objective(checkpoint: Path) -> str:
+    """The objective the SFT checkpoint was trained with (its summary.json; runs from before
+    the presets were anticollapse)."""
+    import json
+
+    try:
+        summary = json.loads((checkpoint.parent / "summary.json").read_text())
+    except (OSError, ValueError):
+        return "anticollapse"
+    value = summary.get("objective", "anticollapse") if isinstance(summary, dict) else None
+    return check_objective(value)
 
 
 def _check_compatible(model_cfg, store, ds, cfg: GRLConfig, checkpoint: Path) -> None:
@@ -178,6 +212,8 @@ def _body(
     model = load_world_model(inputs["sft"])
     _check_compatible(model.config, store, ds, cfg, inputs["sft"])
     model = model.to(dist_ctx.device)
+    objective = cfg.objective or sft_objective(inputs["sft"])
+    freeze_for_grl(model, objective)
     torch.manual_seed(cfg.seed + dist_ctx.rank)
     data = build_training_data(
         store,
@@ -185,12 +221,12 @@ def _body(
         grl_windows(cfg.min_horizon, cfg.horizon),
         cfg.horizon,
         cfg.val_fraction,
-        cfg.seed,
+        cfg.val_seed,
     )
     settings = settings_from(cfg)
     trainer = Trainer(
         model,
-        GRLObjective(data, cfg),
+        GRLObjective(data, cfg, objective),
         settings,
         ctx.out,
         resume_key(cfg, inputs),
@@ -203,8 +239,11 @@ def _body(
     result = trainer.fit()
     summary = {
         "stage": STAGE,
+        "objective": objective,
+        "seed": cfg.seed,
         "training": dataclasses.asdict(result),
         "data": data.summary(),
+        "val_video_ids": data.val_videos,
         "model": model.config.to_dict(),
         "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "schedule": schedule_dict(settings.schedule),

@@ -98,8 +98,9 @@ class AntiCollapse:
         instance_weight: weight of :func:`infonce_loss` on (online, EMA) encodings of the same
             observation: the projection must keep distinct observations distinct (MoCo-style
             instance discrimination). This is the term that holds the target spread up.
-        temperature: InfoNCE temperature τ in distance units (logits = -d/τ; for Euclidean,
-            d is the mean L1 times 2·sqrt(S), see :func:`contrast_distances`).
+        temperature: InfoNCE temperature τ in distance units (logits = -d/τ; the world
+            model's Euclidean distance is scale-matched to the ball's, see
+            :func:`contrast_distances`).
         variance_weight: weight of :func:`variance_loss` (off by default: a per-dimension floor
             also inflates the dimensions that data of low intrinsic dimension does not use).
         variance_floor: per-dimension std floor of online tangent coordinates, in units of
@@ -119,6 +120,26 @@ class AntiCollapse:
                 raise ConfigError(f"invalid {key} = {value!r}: expected a number >= 0")
         if not self.temperature > 0:
             raise ConfigError(f"invalid temperature = {self.temperature!r}: expected > 0")
+
+
+@dataclass
+class LossTerms:
+    """A loss split into the part that regresses predictions and the regulariser part.
+
+    Attributes:
+        prediction: () the prediction terms (SFT: λ·L_TF + (1-λ)·L_rollout; GRL: L_geo + β·L_Δ).
+        regulariser: () the weighted anti-collapse terms (0 when all their weights are 0).
+        logs: floats for metrics.jsonl (the terms, monitors, ``prediction``, ``regulariser``,
+            ``loss``).
+    """
+
+    prediction: Tensor
+    regulariser: Tensor
+    logs: dict[str, float]
+
+    @property
+    def total(self) -> Tensor:
+        return self.prediction + self.regulariser
 
 
 # --------------------------------------------------------------------------- helpers
@@ -176,13 +197,12 @@ def rollout_loss(model, states, actions, targets, mask=None, steps: int = 2, fir
     return masked_mean(model.geometry.dist(z, targets[:, :n]), m)
 
 
-def sft_loss(
-    model, batch: Batch, lam: float, reg: AntiCollapse | None = None
-) -> tuple[Tensor, dict[str, float]]:
-    """L_SFT = λ·L_TF + (1-λ)·L_rollout + anti-collapse terms -> (loss (), logs).
+def sft_terms(model, batch: Batch, lam: float, reg: AntiCollapse | None = None) -> LossTerms:
+    """L_SFT split into prediction = λ·L_TF + (1-λ)·L_rollout and the anti-collapse part.
 
-    Logs (floats): loss, tf, rollout, predictive_nce, predictive_acc, instance_nce,
-    instance_acc, variance, spread (:func:`target_spread` of the targets), c, alpha.
+    Logs (floats): loss, prediction, regulariser, tf, rollout, predictive_nce,
+    predictive_acc, instance_nce, instance_acc, variance, spread (:func:`target_spread` of the
+    targets), c, alpha.
     """
     reg = reg or AntiCollapse()
     online, target_all = encode_batch(model, batch)
@@ -190,10 +210,19 @@ def sft_loss(
     preds = model.step_all(states, batch.actions)
     l_tf = masked_mean(model.geometry.dist(preds, targets), batch.mask)
     l_ro = rollout_loss(model, states, batch.actions, targets, batch.mask, first=preds[:, 0])
-    loss = lam * l_tf + (1 - lam) * l_ro
-    loss, logs = _anti_collapse(model, loss, preds, targets, batch.mask, online, target_all, reg)
-    logs.update(tf=float(l_tf.detach()), rollout=float(l_ro.detach()), loss=float(loss.detach()))
-    return loss, logs
+    pred = lam * l_tf + (1 - lam) * l_ro
+    extra, logs = _anti_collapse(model, preds, targets, batch.mask, online, target_all, reg)
+    logs.update(tf=float(l_tf.detach()), rollout=float(l_ro.detach()))
+    return _finish(pred, extra, logs)
+
+
+def sft_loss(
+    model, batch: Batch, lam: float, reg: AntiCollapse | None = None
+) -> tuple[Tensor, dict[str, float]]:
+    """L_SFT = λ·L_TF + (1-λ)·L_rollout + anti-collapse terms -> (loss (), logs)
+    (:func:`sft_terms`, summed)."""
+    terms = sft_terms(model, batch, lam, reg)
+    return terms.total, terms.logs
 
 
 # ------------------------------------------------------------------------------- GRL
@@ -227,7 +256,26 @@ def grl_loss(
     reg: AntiCollapse | None = None,
     features: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
-    """L_GRL = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ + anti-collapse -> (loss (), logs).
+    """L_GRL = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ + anti-collapse -> (loss (), logs)
+    (:func:`grl_terms`, summed)."""
+    terms = grl_terms(model, s1, actions, targets, gamma, beta, triangle, mask, reg, features)
+    return terms.total, terms.logs
+
+
+def grl_terms(
+    model,
+    s1: Tensor,
+    actions: Tensor,
+    targets: Tensor,
+    gamma: float,
+    beta: float,
+    triangle: Literal["slack", "hinge"] = "slack",
+    mask: Tensor | None = None,
+    reg: AntiCollapse | None = None,
+    features: Tensor | None = None,
+) -> LossTerms:
+    """L_GRL split into prediction = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ and the
+    anti-collapse part.
 
     s1 (B, S) online start states, actions (B, T[, A]) ground-truth actions, targets (B, T, S)
     EMA targets s̄_2..s̄_{T+1}, mask (B, T) True for real steps. The discounted sum runs over
@@ -252,19 +300,18 @@ def grl_loss(
     else:
         slack = hinge = d.new_zeros(())
     l_tri = slack if triangle == "slack" else hinge
-    loss = l_geo + beta * l_tri
+    pred = l_geo + beta * l_tri
     online = target_all = None
     if features is not None:
         online, target_all = model.encode(features), model.encode_target(features)
-    loss, logs = _anti_collapse(model, loss, preds, targets, mask, online, target_all, reg)
+    extra, logs = _anti_collapse(model, preds, targets, mask, online, target_all, reg)
     logs.update(
         geo=float(l_geo.detach()),
         triangle=float(l_tri.detach()),
         triangle_slack=float(slack.detach()),
         triangle_hinge=float(hinge.detach()),
-        loss=float(loss.detach()),
     )
-    return loss, logs
+    return _finish(pred, extra, logs)
 
 
 def grl_batch_loss(
@@ -285,16 +332,10 @@ def grl_batch_loss(
 
 # ---------------------------------------------------------------------- anti-collapse
 def contrast_distances(geometry, x: Tensor, y: Tensor) -> Tensor:
-    """(N, S), (M, S) -> (N, M) distances for the contrastive logits.
-
-    The geometry's own distance, except that Euclidean mean-L1 is multiplied by 2·sqrt(S): it
-    is ~S^(-1/2) smaller than a Euclidean norm, and near the origin the ball's d ~ 2|Δv|, so
-    one temperature means the same in both geometries.
-    """
-    d = geometry.cdist(x, y)
-    if getattr(geometry, "name", "") == "euclidean" and getattr(geometry, "distance", "") == "l1":
-        d = d * (2.0 * x.shape[-1] ** 0.5)
-    return d
+    """(N, S), (M, S) -> (N, M) distances for the contrastive logits: the geometry's own
+    ``cdist``. The world model's Euclidean geometry is scale-matched to the ball
+    (``Euclidean(scale=matched_scale(...))``), so one temperature means the same in both."""
+    return geometry.cdist(x, y)
 
 
 def infonce_loss(
@@ -343,32 +384,64 @@ def target_spread(states: Tensor, geometry, mask=None) -> Tensor:
     return geometry.cdist(x, x)[off].mean()
 
 
-def _anti_collapse(model, loss, preds, targets, mask, online, target_all, reg: AntiCollapse):
-    """loss + weighted InfoNCE / variance terms -> (loss, logs with the collapse monitors).
+def _anti_collapse(model, preds, targets, mask, online, target_all, reg: AntiCollapse):
+    """Weighted InfoNCE / variance terms -> (their sum (), logs with the collapse monitors).
 
     preds, targets (B, T, S) with step mask (B, T); online, target_all (B, T+1, S) encodings of
-    every observation (or None: no instance or variance term).
+    every observation (or None: no instance or variance term). A term of weight 0 is still
+    logged (computed without a graph) but adds nothing.
     """
     g, tau = model.geometry, reg.temperature
     logs: dict[str, float] = {}
-    nce, acc = _infonce(preds, targets, g, tau, mask)
+    total = preds.new_zeros(())
+    with torch.set_grad_enabled(torch.is_grad_enabled() and reg.predictive_weight > 0):
+        nce, acc = _infonce(preds, targets, g, tau, mask)
     if reg.predictive_weight > 0:
-        loss = loss + reg.predictive_weight * nce
+        total = total + reg.predictive_weight * nce
     logs.update(predictive_nce=float(nce.detach()), predictive_acc=float(acc))
     if online is not None:
         omask = observation_mask(mask)
-        inst, iacc = _infonce(online, target_all, g, tau, omask)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and reg.instance_weight > 0):
+            inst, iacc = _infonce(online, target_all, g, tau, omask)
         if reg.instance_weight > 0:
-            loss = loss + reg.instance_weight * inst
+            total = total + reg.instance_weight * inst
         floor = reg.variance_floor * online.shape[-1] ** -0.5
         var = variance_loss(online, g, floor, omask)
         if reg.variance_weight > 0:
-            loss = loss + reg.variance_weight * var
+            total = total + reg.variance_weight * var
         logs.update(instance_nce=float(inst.detach()), instance_acc=float(iacc))
         logs.update(variance=float(var.detach()))
-    if not torch.isfinite(loss.detach()):
-        raise FloatingPointError(f"non-finite loss {float(loss.detach())}: {logs}")
     logs["spread"] = float(target_spread(targets, g, mask))
     logs["c"] = model.curvature
     logs["alpha"] = float(model.projection.log_alpha.detach().exp())
-    return loss, logs
+    return total, logs
+
+
+def _finish(prediction: Tensor, regulariser: Tensor, logs: dict[str, float]) -> LossTerms:
+    """Check finiteness and package the two parts (FloatingPointError on NaN/inf)."""
+    total = prediction + regulariser
+    if not torch.isfinite(total.detach()):
+        raise FloatingPointError(f"non-finite loss {float(total.detach())}: {logs}")
+    logs.update(
+        prediction=float(prediction.detach()),
+        regulariser=float(regulariser.detach()),
+        loss=float(total.detach()),
+    )
+    return LossTerms(prediction, regulariser, logs)
+
+
+def prediction_grad_share(terms: LossTerms, params: list[Tensor]) -> float:
+    """‖∇ prediction‖ / (‖∇ prediction‖ + ‖∇ regulariser‖) over ``params``: the share of the
+    gradient that the prediction terms (TF + rollout in SFT, discounted distances + triangle in
+    GRL) carry. 1 without regulariser terms. The graph is kept (``retain_graph``)."""
+    params = [p for p in params if p.requires_grad]
+
+    def norm(loss: Tensor) -> float:
+        if not loss.requires_grad:
+            return 0.0
+        grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+        sq = sum(float(g.double().pow(2).sum()) for g in grads if g is not None)
+        return sq**0.5
+
+    p, r = norm(terms.prediction), norm(terms.regulariser)
+    return p / (p + r) if p + r > 0 else 1.0

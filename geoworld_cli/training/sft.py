@@ -20,12 +20,17 @@ import torch
 from geoworld_cli.config import check
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
-from geoworld_cli.training.losses import AntiCollapse, Batch, sft_loss
+from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, sft_loss, sft_terms
+from geoworld_cli.training.objectives import (
+    ObjectiveName,
+    anti_collapse_for,
+    check_objective,
+    model_overrides,
+)
 from geoworld_cli.training.trainer import (
     DistContext,
     Trainer,
     TrainingStageResult,
-    anti_collapse_from,
     init_distributed,
     resume_key,
     run_stage_on_ranks,
@@ -42,13 +47,16 @@ STAGE = "sft"
 class SFTConfig:
     """Settings of ``geoworld sft`` (recipe table ``[sft]``).
 
+    Objective: ``objective`` = "paper" (the paper's fixed exp₀ projection, non-contrastive) or
+    "anticollapse" (trainable projection + InfoNCE terms); see ``training/objectives.py``.
     Model: ``geometry``, ``preset`` and the optional overrides ``curvature`` (initial c),
     ``learn_curvature``, ``ema_decay``, ``dropout`` (None keeps the preset's value).
     Loss: ``lam`` weighs teacher forcing against the 2-step rollout; ``predictive_weight``,
     ``instance_weight``, ``temperature``, ``variance_weight``, ``variance_floor`` are the
-    anti-collapse terms (``training/losses.py`` ``AntiCollapse``).
+    anti-collapse terms (``training/losses.py`` ``AntiCollapse``; None = the objective's value).
     Data: ``window`` steps per sampled window; ``val_fraction`` of the training videos (by
-    video, seeded by ``seed``) is held out for the per-epoch validation loss.
+    video, seeded by ``val_seed``, not by ``seed``: runs of every seed hold out the same videos,
+    which ``geoworld plan --split val`` plans) is held out for validation.
     Optimiser: AdamW with ``weight_decay`` (not on biases, norms, log c, log α), gradient-norm
     clip ``grad_clip`` (0 = off), learning rate ``start_lr`` → ``lr`` over ``warmup_steps``,
     ``constant_steps`` at ``lr``, ``decay_steps`` down to ``final_lr``; ``max_steps`` rescales
@@ -59,6 +67,7 @@ class SFTConfig:
     disables it for its maps and distances, which stay float32).
     """
 
+    objective: ObjectiveName = "anticollapse"
     geometry: Literal["hyperbolic", "euclidean"] = "hyperbolic"
     preset: Literal["tiny", "small", "base", "paper"] = "small"
     curvature: float | None = None
@@ -66,10 +75,10 @@ class SFTConfig:
     ema_decay: float | None = None
     dropout: float | None = None
     lam: float = 0.5
-    predictive_weight: float = AntiCollapse.predictive_weight
-    instance_weight: float = AntiCollapse.instance_weight
+    predictive_weight: float | None = None
+    instance_weight: float | None = None
     temperature: float = AntiCollapse.temperature
-    variance_weight: float = AntiCollapse.variance_weight
+    variance_weight: float | None = None
     variance_floor: float = AntiCollapse.variance_floor
     window: int = 8
     lr: float = 4.25e-4
@@ -81,6 +90,7 @@ class SFTConfig:
     batch_size: int = 64
     max_steps: int | None = None
     seed: int = 0
+    val_seed: int = 0
     val_fraction: float = 0.1
     checkpoint_every: int = 200
     log_every: int = 10
@@ -91,6 +101,7 @@ class SFTConfig:
     nonfinite_retries: int = 0
 
     def validate(self) -> None:
+        check_objective(self.objective)
         validate_common(self)
         check(0 <= self.lam <= 1, "lam", self.lam, "a number in [0, 1]")
         check(self.window >= 1, "window", self.window, "an integer >= 1")
@@ -99,7 +110,7 @@ class SFTConfig:
         self.anti_collapse().validate()
 
     def anti_collapse(self) -> AntiCollapse:
-        return anti_collapse_from(self)
+        return anti_collapse_for(self, self.objective)
 
 
 class SFTResult(TrainingStageResult):
@@ -126,6 +137,10 @@ class SFTObjective:
         # Through model(...) so that a DDP wrapper all-reduces the gradients.
         return model(_sft_step_loss, batch, self.lam, self.reg)
 
+    def terms(self, model, batch: Batch) -> LossTerms:
+        """The loss split in prediction and regulariser parts (``pred_grad_share``)."""
+        return sft_terms(model, batch, self.lam, self.reg)
+
     def validation(self, batch_size, rank, world, device):
         return self.data.val.batches(batch_size, rank, world, device)
 
@@ -139,6 +154,7 @@ def build_model_config(cfg: SFTConfig, feature_dim: int, num_actions: int):
         "feature_dim": feature_dim,
         "num_actions": num_actions,
         "max_steps": max(ModelConfig.max_steps, cfg.window),
+        **model_overrides(cfg.objective, feature_dim),
     }
     for key in ("curvature", "learn_curvature", "ema_decay", "dropout"):
         value = getattr(cfg, key)
@@ -163,7 +179,7 @@ def _body(
     store = FeatureStore.open(inputs["extract"])
     ds = store.dataset()
     data = build_training_data(
-        store, ds, sft_windows(cfg.window), cfg.window, cfg.val_fraction, cfg.seed
+        store, ds, sft_windows(cfg.window), cfg.window, cfg.val_fraction, cfg.val_seed
     )
     model_cfg = build_model_config(cfg, store.dim, len(ds.vocabulary))
     torch.manual_seed(cfg.seed)
@@ -186,8 +202,11 @@ def _body(
     result = trainer.fit()
     summary = {
         "stage": STAGE,
+        "objective": cfg.objective,
+        "seed": cfg.seed,
         "training": dataclasses.asdict(result),
         "data": data.summary(),
+        "val_video_ids": data.val_videos,
         "model": model_cfg.to_dict(),
         "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "schedule": schedule_dict(settings.schedule),

@@ -115,16 +115,6 @@ def validate_common(cfg: Any) -> None:
     check(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "'auto', 'cpu' or 'cuda'")
 
 
-def anti_collapse_from(cfg: Any):
-    """The ``AntiCollapse`` weights of a stage config (fields of the same names)."""
-    import dataclasses
-
-    from geoworld_cli.training.losses import AntiCollapse
-
-    names = [f.name for f in dataclasses.fields(AntiCollapse)]
-    return AntiCollapse(**{name: getattr(cfg, name) for name in names})
-
-
 def settings_from(cfg: Any) -> TrainerSettings:
     """The loop settings of a stage config (SFTConfig or GRLConfig); ``max_steps`` rescales the
     warmup/constant/decay phases to that many steps (see :meth:`WSDSchedule.scaled_to`)."""
@@ -750,6 +740,26 @@ class Trainer:
             return None
         return float(total[0] / total[1])
 
+    #: Items in the fixed batch on which ``pred_grad_share`` is measured.
+    SHARE_BATCH = 32
+
+    def grad_share(self) -> float | None:
+        """``pred_grad_share``: the share of the gradient norm from the prediction terms
+        (``losses.prediction_grad_share``) on a fixed batch (drawn with its own generator, so
+        the training stream and resume are untouched); None when the objective cannot split
+        its loss."""
+        from geoworld_cli.training.losses import prediction_grad_share
+
+        terms_fn = getattr(self.objective, "terms", None)
+        if terms_fn is None:
+            return None
+        gen = torch.Generator().manual_seed(self.s.seed + 7919)
+        n = min(self.s.batch_size, self.SHARE_BATCH) * self.dist.world_size
+        batch = self.objective.sample(gen, n, self.dist.rank, self.dist.world_size, self.device)
+        with self._autocast():
+            terms = terms_fn(self.model, batch)
+        return prediction_grad_share(terms, self.params)
+
     def _wrapped(self) -> nn.Module:
         if not self.dist.enabled:
             return self.model
@@ -789,6 +799,16 @@ class Trainer:
         last_val: float | None = None
         kill_at = int(os.environ.get(KILL_ENV, "0") or 0)
         bar = _ProgressBar(self.label, total, self.step, enabled=self.progress)
+        if self.step == 0:
+            self.metrics.append(
+                {
+                    "split": "init",
+                    "step": 0,
+                    "pred_grad_share": self.grad_share(),
+                    "c": self.model.curvature,
+                    "time": time.time(),
+                }
+            )
         with bar:
             while self.step < total:
                 t0 = time.perf_counter()
@@ -833,6 +853,7 @@ class Trainer:
                             "step": self.step,
                             "epoch": round(self.step / self.steps_per_epoch, 4),
                             "loss": last_val,
+                            "pred_grad_share": self.grad_share(),
                             "c": self.model.curvature,
                             "time": time.time(),
                         }

@@ -5,7 +5,8 @@ Formulas and constants follow ``shared/notes/hyperbolic.md`` §5: the asinh form
 projection to maxnorm = (1 - eps)/sqrt(c) with eps = 4e-3 (float32) / 1e-5 (float64), and a
 log-space curvature (held in float64, so float64 maps match a float64 reference to ~1e-15
 whatever c is, while float32 maps see c rounded once) that :meth:`PoincareBall.clamp_` keeps
-in [c_min, c_max] *in place* after each optimiser step (a clamp inside forward would zero its gradient).
+in [c_min, c_max] *in place* after each optimiser step (a clamp inside forward would zero
+its gradient).
 
 All maps work over the last dimension and broadcast over the leading ones. Computation runs
 in float32 or float64 with autocast disabled: half-precision inputs are upcast to float32, and

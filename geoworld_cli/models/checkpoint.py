@@ -67,7 +67,9 @@ def load_world_model(path: str | Path, map_location: str | torch.device = "cpu")
                 f"config implies {tuple(ref.shape)}"
             )
     dtype = next(t.dtype for k, t in tensors.items() if k.startswith("predictor."))
-    model = WorldModel(config).to(dtype)
+    model = WorldModel(config)  # float32, with the curvature's log c in float64
+    if dtype != torch.float32:
+        model = model.to(dtype)
     model.load_state_dict(tensors, strict=True)
     return model.to(map_location)
 

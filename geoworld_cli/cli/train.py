@@ -373,6 +373,18 @@ def grl(
         ),
     ] = None,
     val_seed: ValSeedOpt = None,
+    negatives: Annotated[
+        int | None,
+        typer.Option(
+            "--negatives",
+            help="Corrupted action sequences per episode for a sequence-level InfoNCE on the "
+            "final energy (0 = off; anticollapse objective only).",
+        ),
+    ] = None,
+    negative_weight: Annotated[
+        float | None,
+        typer.Option("--negative-weight", help="Weight of the sequence-level InfoNCE (1.0)."),
+    ] = None,
 ) -> None:
     """Geometric RL: refine the SFT model with discounted rollout distances + triangle term.
 
@@ -389,6 +401,8 @@ def grl(
         _common(
             objective=objective,
             val_seed=val_seed,
+            negatives=negatives,
+            negative_weight=negative_weight,
             gamma=gamma,
             beta=beta,
             triangle=triangle,

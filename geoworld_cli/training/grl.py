@@ -17,7 +17,7 @@ from typing import Any, Literal
 import torch
 
 from geoworld_cli.config import check
-from geoworld_cli.errors import RunError
+from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
 from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, grl_terms
@@ -52,7 +52,10 @@ class GRLConfig:
     (``training/objectives.py``); None = the objective the SFT checkpoint was trained with.
     Loss: discount ``gamma``, triangle weight ``beta``, ``triangle`` = "slack" (geodesic slack,
     the default) or "hinge" (the paper's literal form, identically 0 for a metric; kept for the
-    ablation); anti-collapse terms as in SFT. Data: episodes of ``min_horizon..horizon`` steps.
+    ablation); anti-collapse terms as in SFT; ``negatives`` corrupted action sequences per
+    episode weighed by ``negative_weight`` in a sequence-level InfoNCE on the final energy
+    (``training/sequence_contrast.py``; 0 = off, and 0 under objective "paper"). Data:
+    episodes of ``min_horizon..horizon`` steps.
     The optimiser/schedule/loop fields mean what they mean for :class:`SFTConfig`.
     """
 
@@ -62,6 +65,8 @@ class GRLConfig:
     triangle: Literal["slack", "hinge"] = "slack"
     horizon: int = 6
     min_horizon: int = 1
+    negatives: int = 0
+    negative_weight: float = 1.0
     predictive_weight: float | None = None
     instance_weight: float | None = None
     temperature: float = AntiCollapse.temperature
@@ -99,7 +104,23 @@ class GRLConfig:
             self.min_horizon,
             f"an integer in [1, horizon = {self.horizon}]",
         )
+        check(self.negatives >= 0, "negatives", self.negatives, "an integer >= 0")
+        check(
+            0 <= self.negative_weight < float("inf"),
+            "negative_weight",
+            self.negative_weight,
+            "a finite number >= 0",
+        )
         self.anti_collapse(self.objective or "anticollapse")
+        self.check_objective(self.objective)
+
+    def check_objective(self, objective: str | None) -> None:
+        """The paper's GRL is non-contrastive: no sequence negatives under it."""
+        if objective == "paper" and self.negatives > 0 and self.negative_weight > 0:
+            raise ConfigError(
+                f"invalid negatives = {self.negatives} with objective 'paper': the paper's GRL "
+                "is non-contrastive; use --negatives 0 or --objective anticollapse"
+            )
 
     def anti_collapse(self, objective: str) -> AntiCollapse:
         return anti_collapse_for(self, objective)
@@ -109,7 +130,7 @@ class GRLResult(TrainingStageResult):
     """Result of :func:`run_grl` (see :class:`TrainingStageResult`)."""
 
 
-def _grl_step_terms(model, batch: Batch, gamma: float, beta: float, triangle: str, reg):
+def _grl_step_terms(model, batch: Batch, cfg: GRLConfig, reg) -> LossTerms:
     s1 = model.encode(batch.features[:, 0])
     targets = model.encode_target(batch.features[:, 1:])
     return grl_terms(
@@ -117,17 +138,19 @@ def _grl_step_terms(model, batch: Batch, gamma: float, beta: float, triangle: st
         s1,
         batch.actions,
         targets,
-        gamma,
-        beta,
-        triangle,
+        cfg.gamma,
+        cfg.beta,
+        cfg.triangle,
         mask=batch.mask,
         reg=reg,
         features=batch.features,  # the instance anti-collapse term needs them
+        negatives=cfg.negatives,
+        negative_weight=cfg.negative_weight,
     )
 
 
-def _grl_step_loss(model, batch: Batch, gamma: float, beta: float, triangle: str, reg):
-    terms = _grl_step_terms(model, batch, gamma, beta, triangle, reg)
+def _grl_step_loss(model, batch: Batch, cfg: GRLConfig, reg):
+    terms = _grl_step_terms(model, batch, cfg, reg)
     return terms.total, terms.logs
 
 
@@ -144,13 +167,11 @@ class GRLObjective:
         return self.data.train.sample(generator, global_batch, rank, world, device)
 
     def loss(self, model, batch: Batch):
-        c = self.cfg
-        return model(_grl_step_loss, batch, c.gamma, c.beta, c.triangle, self.reg)
+        return model(_grl_step_loss, batch, self.cfg, self.reg)
 
     def terms(self, model, batch: Batch) -> LossTerms:
         """The loss split in prediction and regulariser parts (``pred_grad_share``)."""
-        c = self.cfg
-        return _grl_step_terms(model, batch, c.gamma, c.beta, c.triangle, self.reg)
+        return _grl_step_terms(model, batch, self.cfg, self.reg)
 
     def validation(self, batch_size, rank, world, device):
         return self.data.val.batches(batch_size, rank, world, device)
@@ -213,6 +234,7 @@ def _body(
     _check_compatible(model.config, store, ds, cfg, inputs["sft"])
     model = model.to(dist_ctx.device)
     objective = cfg.objective or sft_objective(inputs["sft"])
+    cfg.check_objective(objective)
     freeze_for_grl(model, objective)
     torch.manual_seed(cfg.seed + dist_ctx.rank)
     data = build_training_data(

@@ -273,9 +273,13 @@ def grl_terms(
     mask: Tensor | None = None,
     reg: AntiCollapse | None = None,
     features: Tensor | None = None,
+    negatives: int = 0,
+    negative_weight: float = 0.0,
 ) -> LossTerms:
     """L_GRL split into prediction = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ and the
-    anti-collapse part.
+    regulariser part: the anti-collapse terms, plus ``negative_weight`` · L_seq over
+    ``negatives`` corrupted sequences per episode when both are > 0
+    (``training/sequence_contrast.py``).
 
     s1 (B, S) online start states, actions (B, T[, A]) ground-truth actions, targets (B, T, S)
     EMA targets s̄_2..s̄_{T+1}, mask (B, T) True for real steps. The discounted sum runs over
@@ -305,6 +309,16 @@ def grl_terms(
     if features is not None:
         online, target_all = model.encode(features), model.encode_target(features)
     extra, logs = _anti_collapse(model, preds, targets, mask, online, target_all, reg)
+    if negatives > 0 and negative_weight > 0:
+        from geoworld_cli.training.sequence_contrast import sequence_contrast_loss
+
+        last = (m.sum(1) - 1).clamp_min(0)
+        goal = targets[torch.arange(targets.shape[0], device=targets.device), last]
+        l_seq, seq_acc = sequence_contrast_loss(
+            model, s1, actions, goal, mask, negatives, reg.temperature
+        )
+        extra = extra + negative_weight * l_seq
+        logs.update(sequence_nce=float(l_seq.detach()), sequence_acc=float(seq_acc))
     logs.update(
         geo=float(l_geo.detach()),
         triangle=float(l_tri.detach()),

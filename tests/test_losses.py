@@ -183,7 +183,8 @@ def test_sft_loss_combines_terms_and_reaches_log_c():
     ro = rollout_loss(model, s, batch.actions, tg, batch.mask)
     expect = lam * tf + (1 - lam) * ro
     assert math.isclose(num(loss.detach()), num(expect.detach()), rel_tol=1e-10)
-    assert {"tf", "rollout", "spread", "c", "alpha", "instance_nce", "predictive_nce"} <= set(logs)
+    assert {"tf", "rollout", "spread", "c", "alpha", "prediction", "regulariser"} <= set(logs)
+    assert "predictive_nce" not in logs and logs["regulariser"] == 0.0  # weight 0: not computed
     full, _ = sft_loss(model, batch, lam)  # default anti-collapse terms on
     full.backward()
     grad = model.geometry.log_c.grad

@@ -384,13 +384,20 @@ def variance_loss(states: Tensor, geometry, floor: float, mask=None) -> Tensor:
     return F.relu(floor - (v.var(dim=0) + 1e-8).sqrt()).mean()
 
 
+#: Rows of a batch the logged target spread is measured on (a monitor, not a loss).
+SPREAD_ROWS = 256
+
+
 @torch.no_grad()
-def target_spread(states: Tensor, geometry, mask=None) -> Tensor:
+def target_spread(states: Tensor, geometry, mask=None, max_rows: int | None = None) -> Tensor:
     """Mean distance d over distinct pairs of a batch of states -> () (0 with < 2 rows).
 
-    states (..., S), or (B, L, S) with mask (B, L). The collapse indicator in the logs.
+    states (..., S), or (B, L, S) with mask (B, L); ``max_rows`` keeps the first that many
+    rows (the training logs use :data:`SPREAD_ROWS`). The collapse indicator in the logs.
     """
     x = _rows(states, mask)
+    if max_rows is not None:
+        x = x[:max_rows]
     n = x.shape[0]
     if n < 2:
         return x.new_zeros(())
@@ -402,30 +409,28 @@ def _anti_collapse(model, preds, targets, mask, online, target_all, reg: AntiCol
     """Weighted InfoNCE / variance terms -> (their sum (), logs with the collapse monitors).
 
     preds, targets (B, T, S) with step mask (B, T); online, target_all (B, T+1, S) encodings of
-    every observation (or None: no instance or variance term). A term of weight 0 is still
-    logged (computed without a graph) but adds nothing.
+    every observation (or None: no instance or variance term). A term of weight 0 is neither
+    computed nor logged (its pairwise distances would dominate the step's cost).
     """
     g, tau = model.geometry, reg.temperature
     logs: dict[str, float] = {}
     total = preds.new_zeros(())
-    with torch.set_grad_enabled(torch.is_grad_enabled() and reg.predictive_weight > 0):
-        nce, acc = _infonce(preds, targets, g, tau, mask)
     if reg.predictive_weight > 0:
+        nce, acc = _infonce(preds, targets, g, tau, mask)
         total = total + reg.predictive_weight * nce
-    logs.update(predictive_nce=float(nce.detach()), predictive_acc=float(acc))
+        logs.update(predictive_nce=float(nce.detach()), predictive_acc=float(acc))
     if online is not None:
         omask = observation_mask(mask)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and reg.instance_weight > 0):
-            inst, iacc = _infonce(online, target_all, g, tau, omask)
         if reg.instance_weight > 0:
+            inst, iacc = _infonce(online, target_all, g, tau, omask)
             total = total + reg.instance_weight * inst
-        floor = reg.variance_floor * online.shape[-1] ** -0.5
-        var = variance_loss(online, g, floor, omask)
+            logs.update(instance_nce=float(inst.detach()), instance_acc=float(iacc))
         if reg.variance_weight > 0:
+            floor = reg.variance_floor * online.shape[-1] ** -0.5
+            var = variance_loss(online, g, floor, omask)
             total = total + reg.variance_weight * var
-        logs.update(instance_nce=float(inst.detach()), instance_acc=float(iacc))
-        logs.update(variance=float(var.detach()))
-    logs["spread"] = float(target_spread(targets, g, mask))
+            logs.update(variance=float(var.detach()))
+    logs["spread"] = float(target_spread(targets, g, mask, max_rows=SPREAD_ROWS))
     logs["c"] = model.curvature
     logs["alpha"] = float(model.projection.log_alpha.detach().exp())
     return total, logs

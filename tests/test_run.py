@@ -68,8 +68,11 @@ def test_stage_runs_then_is_up_to_date_then_reruns_on_change(tmp_path: Path):
     changed = execute_stage(run, "demo", Cfg(5), {"src": src}, _writer)
     assert not changed.skipped and (run.path("demo", "data.txt").read_text() == "5")
 
-    # An input that changes makes the stage stale, and the next call reruns it.
+    # Touching an input (same content) keeps it up to date; new content makes it stale and
+    # the next call reruns it.
     os.utime(src, ns=(1, 1))
+    assert run.stage_state("demo") == ("up to date", "")
+    src.write_text("v2")
     state, detail = run.stage_state("demo")
     assert state == "stale" and "src" in detail
     assert not execute_stage(run, "demo", Cfg(5), {"src": src}, _writer).skipped

@@ -350,7 +350,8 @@ def test_sft_end_to_end_metrics_summary_and_skip(tmp_path, base_run):
     out = run.path("sft")
     assert not result.skipped and result.steps == 12
     assert {p.name for p in out.iterdir() if not p.name.startswith(".")} == {
-        "model.safetensors", "trainer_state.safetensors", "metrics.jsonl", "summary.json"
+        "model.safetensors", "trainer_state.safetensors", "metrics.jsonl", "summary.json",
+        "curves.png",
     }  # fmt: skip
     recs = metrics(out / "metrics.jsonl")
     train = [r for r in recs if r["split"] == "train"]

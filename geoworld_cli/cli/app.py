@@ -10,6 +10,7 @@ import typer
 
 from geoworld_cli import __version__
 from geoworld_cli.cli import (
+    curves,
     dataset,
     demo,
     evaluate,
@@ -28,7 +29,6 @@ app = typer.Typer(
     no_args_is_help=True,
     rich_markup_mode="markdown",
     pretty_exceptions_show_locals=False,
-    add_completion=False,
 )
 
 
@@ -43,11 +43,42 @@ def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
     ),
+    quiet: bool = typer.Option(
+        False,
+        "--quiet",
+        "-q",
+        help="For scripts: print no tables, notes or progress bars (errors and --json output "
+        "still appear; the exit code says how it went).",
+    ),
+    keep_stale_code: bool = typer.Option(
+        False,
+        "--keep-stale-code",
+        help="Count stages computed by another version of the code as up to date instead of "
+        "rerunning them (same as GEOWORLD_KEEP_STALE_CODE=1).",
+    ),
 ) -> None:
     """GeoWorld command-line toolkit."""
+    import os
+
+    from geoworld_cli.cli.common import set_quiet
+
+    if keep_stale_code:
+        os.environ["GEOWORLD_KEEP_STALE_CODE"] = "1"
+    set_quiet(quiet)
 
 
-for module in (synth, dataset, extract, train, plan, evaluate, landscape, status, demo):
+for module in (
+    synth,
+    dataset,
+    extract,
+    train,
+    plan,
+    evaluate,
+    landscape,
+    status,
+    demo,
+    curves,
+):
     module.register(app)
 
 

@@ -57,6 +57,22 @@ JsonOpt = Annotated[
 ]
 
 DEFAULT_RUN = Path("runs/default")
+QUIET_ENV = "GEOWORLD_QUIET"
+
+
+def set_quiet(quiet: bool) -> None:
+    """``geoworld --quiet``: silence tables, notes and progress bars (not errors, not --json)."""
+    import os
+
+    console.quiet = quiet
+    if quiet:
+        os.environ[QUIET_ENV] = "1"
+
+
+def is_quiet() -> bool:
+    import os
+
+    return console.quiet or os.environ.get(QUIET_ENV) == "1"
 
 
 def handle_errors(fn: F) -> F:
@@ -98,16 +114,27 @@ def print_json(obj: Any) -> None:
 
 
 def open_run(run: Path, from_run: Path | None = None, create: bool = True):
-    """The RunDir for ``--run`` (created if needed) with ``--from`` as its source."""
+    """The RunDir for ``--run`` (created if needed) with ``--from`` as its source.
+
+    The first ``--from`` given to a run is recorded in its manifest (key ``source``) and used by
+    its later stages when they are given none.
+    """
     from geoworld_cli.run import RunDir
 
+    if from_run is None and Path(run).is_dir():
+        from_run = RunDir(run, create=False).recorded_source()
+        source = RunDir(from_run, create=False) if from_run is not None else None
+        return RunDir(run, source=source, create=create)
     source = RunDir(from_run, create=False) if from_run is not None else None
-    return RunDir(run, source=source, create=create)
+    rd = RunDir(run, source=source, create=create)
+    if source is not None and create:
+        rd.record_source(source)
+    return rd
 
 
 def report_skip(outcome: Any, as_json: bool) -> None:
     """Say that a stage was up to date (human mode only)."""
-    if outcome.skipped and not as_json:
+    if outcome.skipped and not as_json and not is_quiet():
         err_console.print(
             f"[green]{outcome.key}[/] is up to date (same config and inputs); "
             "use --force to rerun it"

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import typer
-from rich.table import Table
+from rich.markup import escape
 
 from geoworld_cli.cli.common import DEFAULT_RUN, JsonOpt, RunOpt, console, handle_errors, print_json
 
@@ -40,6 +40,8 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
                 "duration_s": rec.get("duration_s"),
                 "config_hash": rec.get("config_hash"),
                 "version": rec.get("version"),
+                "code_version": rec.get("code_version"),
+                "source": rd.read_manifest().get("source"),
             }
         )
     if as_json:
@@ -48,23 +50,31 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
     if not rows:
         console.print(f"run [bold]{run}[/]: no stage has run yet")
         return
-    table = Table(title=f"run {run}")
+    from geoworld_cli.cli.tables import summary_table
+
+    table = summary_table(f"run {run}")
     table.add_column("stage", no_wrap=True)
     table.add_column("state", no_wrap=True)
     table.add_column("started (UTC)", no_wrap=True)
     table.add_column("duration", justify="right", no_wrap=True)
     table.add_column("config", no_wrap=True)
-    table.add_column("detail")
     colours = {"up to date": "green", "stale": "yellow", "failed": "red", "running": "cyan"}
+    notes = []
     for r in rows:
         colour = colours.get(r["state"], "magenta")
         dur = f"{r['duration_s']:.1f} s" if isinstance(r["duration_s"], int | float) else "-"
+        state = f"[{colour}]{r['state']}[/]"
+        if r["detail"]:
+            notes.append((r["stage"], colour, r["state"], r["detail"]))
+            state += f" [{len(notes)}]"
         table.add_row(
             r["stage"],
-            f"[{colour}]{r['state']}[/]",
+            state,
             (r["started_at"] or "-")[5:19].replace("T", " ") or "-",
             dur,
             (r["config_hash"] or "-")[:8],
-            r["detail"][:80],
         )
     console.print(table)
+    # Reasons go below the table as wrapped sentences, readable in 80 columns.
+    for i, (stage, colour, state, detail) in enumerate(notes, 1):
+        console.print(f"[{i}] [bold]{stage}[/] [{colour}]{state}[/]: {escape(detail)}")

@@ -13,6 +13,7 @@ happen inside the commands.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -26,10 +27,12 @@ from geoworld_cli.cli.common import (
     RunOpt,
     console,
     handle_errors,
+    is_quiet,
     open_run,
     print_json,
     report_skip,
 )
+from geoworld_cli.cli.stagelog import stage_log
 
 
 def register(app: typer.Typer) -> None:
@@ -125,6 +128,43 @@ TempOpt = Annotated[
 ProgressOpt = Annotated[
     bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")
 ]
+TensorBoardOpt = Annotated[
+    bool,
+    typer.Option(
+        "--tensorboard",
+        help="Also write TensorBoard event files of the logged scalars to RUN/<stage>/tensorboard "
+        "(needs the optional extra: pip install 'geoworld[tensorboard]').",
+    ),
+]
+
+
+def curve_options(tensorboard: bool):
+    """Ask the training stage to write TensorBoard events too (``--tensorboard``)."""
+    import contextlib
+
+    from geoworld_cli.analysis.curves import TENSORBOARD_ENV
+
+    if not tensorboard:
+        return contextlib.nullcontext()
+    return _env(TENSORBOARD_ENV, "1")
+
+
+def _env(name: str, value: str):
+    import contextlib
+
+    @contextlib.contextmanager
+    def scoped():
+        old = os.environ.get(name)
+        os.environ[name] = value
+        try:
+            yield
+        finally:
+            if old is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = old
+
+    return scoped()
 
 
 def _common(**values: Any) -> dict[str, Any]:
@@ -136,7 +176,7 @@ def _is_main_process() -> bool:
 
 
 def _print_summary(result: Any, run: Any, as_json: bool) -> None:
-    from rich.table import Table
+    from geoworld_cli.cli.tables import summary_table
 
     if not _is_main_process():
         return
@@ -149,7 +189,7 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
 
     train = result.summary.get("training", {})
     data = result.summary.get("data", {})
-    table = Table(title=f"{result.stage} — run {run}")
+    table = summary_table(f"{result.stage} — run {run}")
     table.add_column("quantity")
     table.add_column("value", justify="right")
     rows = [
@@ -168,6 +208,7 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
             "-" if train.get("resumed_from") is None else str(train["resumed_from"]),
         ),
         ("checkpoint", result.checkpoint),
+        ("curves", str(Path(result.checkpoint).with_name("curves.png"))),
     ]
     for name, value in rows:
         table.add_row(name, value)
@@ -231,6 +272,7 @@ def sft(
     amp: AmpOpt = None,
     nonfinite_retries: RetryOpt = None,
     progress: ProgressOpt = True,
+    tensorboard: TensorBoardOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -282,10 +324,11 @@ def sft(
         section="sft",
     )
     rd = open_run(run, from_run)
-    result = run_sft(rd, cfg, force=force, progress=progress)
-    if _is_main_process():
-        report_skip(result_outcome(result), as_json)
-    _print_summary(result, run, as_json)
+    with stage_log(rd.path("sft", "sft.log")), curve_options(tensorboard):
+        result = run_sft(rd, cfg, force=force, progress=progress and not is_quiet())
+        if _is_main_process():
+            report_skip(result_outcome(result), as_json)
+        _print_summary(result, run, as_json)
 
 
 def result_outcome(result: Any) -> Any:
@@ -343,6 +386,7 @@ def grl(
     amp: AmpOpt = None,
     nonfinite_retries: RetryOpt = None,
     progress: ProgressOpt = True,
+    tensorboard: TensorBoardOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -390,7 +434,8 @@ def grl(
         section="grl",
     )
     rd = open_run(run, from_run)
-    result = run_grl(rd, cfg, force=force, progress=progress)
-    if _is_main_process():
-        report_skip(result_outcome(result), as_json)
-    _print_summary(result, run, as_json)
+    with stage_log(rd.path("grl", "grl.log")), curve_options(tensorboard):
+        result = run_grl(rd, cfg, force=force, progress=progress and not is_quiet())
+        if _is_main_process():
+            report_skip(result_outcome(result), as_json)
+        _print_summary(result, run, as_json)

@@ -1,7 +1,12 @@
-"""Cheap, stable fingerprints of input artifacts and configs.
+"""Cheap, stable, content-based fingerprints of input artifacts and configs.
 
-A file's fingerprint is its relative path, size and modification time (ns); a folder's is the
-hash of its files' fingerprints. Content hashing would be exact but reads gigabytes of video.
+A file's fingerprint is its size and a SHA-256 of its content — the whole content up to
+:data:`FULL_HASH_BYTES`, and for larger files (videos, big feature shards) the first, middle and
+last :data:`SAMPLE_BYTES` — so a copied or moved run (``cp -r``, which changes modification
+times) keeps its fingerprints. Hashes are cached per process by (path, size, mtime), so a file
+is read at most once per command. A folder's fingerprint hashes its files' relative paths and
+fingerprints; hidden files (temp files, locks) and ``*.log`` files (console logs, written after
+the stage's outputs) are left out.
 """
 
 from __future__ import annotations
@@ -14,31 +19,60 @@ from pathlib import Path
 from typing import Any
 
 MISSING = "missing"
+#: Files up to this size are hashed whole; larger ones by three samples plus their size.
+FULL_HASH_BYTES = 64 * 1024 * 1024
+SAMPLE_BYTES = 1024 * 1024
+#: Files in a folder that its fingerprint ignores (besides hidden ones).
+IGNORED_SUFFIXES = (".log",)
+
+_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def _content_hash(path: Path, size: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        if size <= FULL_HASH_BYTES:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        else:
+            for offset in (0, size // 2, size - SAMPLE_BYTES):
+                f.seek(offset)
+                h.update(f.read(SAMPLE_BYTES))
+    return h.hexdigest()[:16]
+
+
+def file_fingerprint(path: Path) -> str:
+    """``<size>:<content hash>`` of one file (cached by path, size and mtime)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    cached = _CACHE.get(key)
+    if cached is None:
+        cached = _CACHE[key] = f"{st.st_size}:{_content_hash(path, st.st_size)}"
+    return cached
 
 
 def path_fingerprint(path: str | os.PathLike[str]) -> str:
-    """Fingerprint of a file or a folder (recursively; hidden temp files are ignored)."""
+    """Fingerprint of a file or a folder (recursively; hidden files and logs are ignored)."""
     path = Path(path)
     if not path.exists():
         return MISSING
     h = hashlib.sha256()
     if path.is_file():
-        st = path.stat()
-        h.update(f"{path.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+        h.update(f"{path.name}:{file_fingerprint(path)}".encode())
         return h.hexdigest()[:16]
     for root, dirs, files in os.walk(path):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         for name in sorted(files):
-            if name.startswith("."):
+            if name.startswith(".") or name.endswith(IGNORED_SUFFIXES):
                 continue
             p = Path(root, name)
             rel = p.relative_to(path).as_posix()
             try:
-                st = p.stat()
+                fp = file_fingerprint(p)
             except OSError:  # a dangling link or an unreadable file: the stage reports it
                 h.update(f"{rel}:unreadable\n".encode())
                 continue
-            h.update(f"{rel}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+            h.update(f"{rel}:{fp}\n".encode())
     return h.hexdigest()[:16]
 
 

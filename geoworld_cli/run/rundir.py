@@ -27,6 +27,7 @@ from geoworld_cli import __version__
 from geoworld_cli.errors import RunBusyError, RunError
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import MISSING, path_fingerprint
+from geoworld_cli.run.provenance import code_version, keep_stale_code, recorded_input_path
 
 MANIFEST = "manifest.json"
 
@@ -89,6 +90,19 @@ class RunDir:
             data["version"] = __version__
             atomic_write_json(self.manifest_path, data)
             return rec
+
+    def recorded_source(self) -> Path | None:
+        """The ``--from`` run recorded by this run's first stage that had one (or None)."""
+        source = self.read_manifest().get("source")
+        return Path(source) if isinstance(source, str) and source else None
+
+    def record_source(self, source: RunDir) -> None:
+        """Remember ``source`` as this run's ``--from`` unless one is recorded already."""
+        with self._flock("manifest", blocking=True):
+            data = self.read_manifest()
+            if not data.get("source"):
+                data["source"] = str(source.root.resolve())
+                atomic_write_json(self.manifest_path, data)
 
     # ------------------------------------------------------------------ locks
     @contextlib.contextmanager
@@ -153,10 +167,14 @@ class RunDir:
         changed = [
             name
             for name, inp in rec.get("inputs", {}).items()
-            if path_fingerprint(inp["path"]) != inp["fingerprint"]
+            if path_fingerprint(recorded_input_path(inp, self.root)) != inp["fingerprint"]
         ]
         if changed:
             return "stale", "inputs changed: " + ", ".join(changed)
+        recorded_code = rec.get("code_version")
+        if recorded_code != code_version() and not keep_stale_code():
+            was = recorded_code or "not recorded"
+            return "stale", f"code changed since the stage ran (code {was} -> {code_version()})"
         out_dir = self.root / rec.get("out_dir", key)
         current = path_fingerprint(out_dir)
         if current == MISSING:

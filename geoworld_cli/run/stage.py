@@ -19,6 +19,7 @@ from geoworld_cli import __version__
 from geoworld_cli.errors import GeoWorldError, StageFailed
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+from geoworld_cli.run.provenance import code_version, input_record, keep_stale_code, provenance
 from geoworld_cli.run.rundir import RunDir, now_iso
 
 
@@ -42,10 +43,17 @@ class StageOutcome:
     record: dict[str, Any]
 
 
-def inputs_fingerprints(inputs: dict[str, Path]) -> dict[str, dict[str, str]]:
-    return {
-        name: {"path": str(p), "fingerprint": path_fingerprint(p)} for name, p in inputs.items()
-    }
+def inputs_fingerprints(
+    inputs: dict[str, Path], root: Path | None = None
+) -> dict[str, dict[str, Any]]:
+    """Fingerprint of every input; a path inside the run ``root`` is kept relative to it
+    (``"in_run": true``) so that a copied or moved run still matches its record."""
+    return {name: input_record(p, root) for name, p in inputs.items()}
+
+
+def _config_device(config: Any) -> str | None:
+    device = config.get("device") if isinstance(config, dict) else None
+    return device if isinstance(device, str) else None
 
 
 def execute_stage(
@@ -61,14 +69,16 @@ def execute_stage(
 
     ``out_dir`` is the folder the stage owns inside the run (defaults to ``key``). A stage is up
     to date when its last execution finished, with the same config hash, the same input
-    fingerprints, and its output folder unchanged since. Raises ``RunBusyError`` if another
-    process runs the same key, ``GeoWorldError`` for user mistakes (the record says failed), and
-    ``StageFailed`` (chained to the original exception) for anything else.
+    fingerprints, the same code version (``run/provenance.py``; ``GEOWORLD_KEEP_STALE_CODE=1``
+    waives that), and its output folder unchanged since. The record keeps the provenance.
+    Raises ``RunBusyError`` if another process runs the same key, ``GeoWorldError`` for user
+    mistakes (the record says failed), and ``StageFailed`` (chained to the original exception)
+    for anything else.
     """
     out = run.stage_dir(out_dir or key)
     with run.stage_lock(key):
         chash = config_hash(cfg)
-        fps = inputs_fingerprints(inputs)
+        fps = inputs_fingerprints(inputs, run.root)
         prev = run.record(key)
         if (
             not force
@@ -77,6 +87,7 @@ def execute_stage(
             and prev.get("config_hash") == chash
             and prev.get("inputs") == fps
             and prev.get("outputs_fingerprint") == path_fingerprint(out)
+            and (keep_stale_code() or prev.get("code_version") == code_version())
         ):
             return StageOutcome(key, True, prev.get("result", {}), prev)
 
@@ -93,6 +104,8 @@ def execute_stage(
             config=resolved,
             inputs=fps,
             version=__version__,
+            code_version=code_version(),
+            provenance=provenance(_config_device(resolved)),
             error=None,
         )
         ctx = StageContext(run=run, key=key, out=out, cfg=cfg, previous=prev)

@@ -974,13 +974,15 @@ NOT_IN_RESUME_KEY = ("device", "checkpoint_every", "log_every", "nonfinite_retri
 
 
 def resume_key(cfg: Any, inputs: dict[str, Path]) -> str:
-    """Hash of the config (less :data:`NOT_IN_RESUME_KEY`) and the inputs' fingerprints (not
-    their paths, so ``--from ./a`` and ``--from /abs/a`` resume the same checkpoint)."""
+    """Hash of the config (less :data:`NOT_IN_RESUME_KEY`), the inputs' fingerprints (not
+    their paths, so ``--from ./a`` and ``--from /abs/a`` resume the same checkpoint) and the
+    code version (a checkpoint of other code is not resumed: the stage retrains)."""
     from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+    from geoworld_cli.run.provenance import code_version
 
     values = {k: v for k, v in to_jsonable(cfg).items() if k not in NOT_IN_RESUME_KEY}
     prints = {name: path_fingerprint(p) for name, p in inputs.items()}
-    return config_hash({"config": values, "inputs": prints})
+    return config_hash({"config": values, "inputs": prints, "code": code_version()})
 
 
 @dataclass
@@ -1027,11 +1029,14 @@ class TrainingStageResult:
 
 
 def write_summary(out: Path, summary: dict[str, Any], dist_ctx: DistContext) -> None:
-    """``summary.json`` (rank 0, atomic)."""
+    """``summary.json`` and the stage's ``curves.png`` (rank 0, atomic)."""
     from geoworld_cli.run.atomic import atomic_write_json
 
     if dist_ctx.is_main:
         atomic_write_json(out / SUMMARY_FILE, summary)
+        from geoworld_cli.analysis.curves import write_stage_curves
+
+        write_stage_curves(out)  # curves.png (+ TensorBoard events with --tensorboard)
 
 
 def schedule_dict(schedule: WSDSchedule) -> dict[str, Any]:

@@ -1,0 +1,196 @@
+"""Training curves from ``metrics.jsonl``: one PNG per stage, overlays across runs, TensorBoard.
+
+``metrics.jsonl`` (``training/trainer.py``) holds train records (``split: "train"``: step, lr,
+the loss terms, c, grad_norm, spread, timings) and validation records (``split: "val"``: step,
+loss, c, and any other validation terms). :func:`plot_curves` draws, against the step:
+
+* one panel per loss term — the train value (solid) and, where validation logs it, the val
+  value (dashed, with markers);
+* the learning rate, the curvature c, the target spread, and the gradient norm.
+
+Every training stage calls :func:`write_stage_curves` at its end (``RUN/<stage>/curves.png``;
+with ``GEOWORLD_TENSORBOARD=1`` also TensorBoard event files in ``RUN/<stage>/tensorboard``).
+``geoworld curves --run A --run B`` overlays runs (one colour per run).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+METRICS_FILE = "metrics.jsonl"
+CURVES_FILE = "curves.png"
+TENSORBOARD_DIR = "tensorboard"
+#: Set to 1 (``geoworld sft/grl --tensorboard``) to write TensorBoard events at the stage end.
+TENSORBOARD_ENV = "GEOWORLD_TENSORBOARD"
+
+#: Record keys that are not curves (bookkeeping) or have their own panel.
+NOT_LOSSES = frozenset({"split", "step", "epoch", "time", "samples_per_s", "ms_per_step"})
+MARKERS = "os^Dv<>P"
+OWN_PANELS = ("lr", "c", "spread", "grad_norm")
+PANEL_TITLES = {
+    "lr": "learning rate",
+    "c": "curvature c",
+    "spread": "target spread",
+    "grad_norm": "gradient norm (before clipping)",
+}
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """The complete records of a ``metrics.jsonl`` (a line cut by a kill is skipped)."""
+    out = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int):
+            out.append(rec)
+    return out
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def series(records: list[dict[str, Any]], split: str, key: str) -> tuple[list[int], list[float]]:
+    """(steps, values) of ``key`` in the records of ``split`` (non-finite values dropped)."""
+    pts = [(r["step"], r.get(key)) for r in records if r.get("split") == split]
+    pts = [(s, float(v)) for s, v in pts if _finite(v)]
+    return [s for s, _ in pts], [v for _, v in pts]
+
+
+def loss_terms(records: list[dict[str, Any]]) -> list[str]:
+    """Loss-like keys (``loss`` first, then the others alphabetically) of train or val records."""
+    keys = {
+        k
+        for r in records
+        for k, v in r.items()
+        if k not in NOT_LOSSES and k not in OWN_PANELS and _finite(v)
+    }
+    return sorted(keys, key=lambda k: (k != "loss", k))
+
+
+def plot_curves(runs: list[dict[str, Any]], path: Path, title: str) -> Path:
+    """One figure; each run: ``label``, ``records``. Panels: loss terms, then lr, c, spread,
+    grad norm (panels with no data in any run are left out). The legend sits outside."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from geoworld_cli.analysis.plots import _save
+
+    all_records = [r for run in runs for r in run["records"]]
+    panels = [("loss", k) for k in loss_terms(all_records)]
+    panels += [("own", k) for k in OWN_PANELS if any(_finite(r.get(k)) for r in all_records)]
+    if not panels:
+        raise ValueError("no finite metric to plot")
+    cols = min(3, len(panels))
+    nrows = -(-len(panels) // cols)
+    width, height = 3.6 * cols + 2.4, 2.6 * nrows + 0.9
+    fig = Figure(figsize=(width, height), dpi=90)  # fixed layout: "constrained" is slow here
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(
+        left=0.6 / width,
+        right=1 - 2.5 / width,
+        bottom=0.5 / height,
+        top=1 - 0.75 / height,
+        wspace=0.35,
+        hspace=0.55,
+    )
+    fig.suptitle(title, fontsize=9)
+    handles: dict[str, Any] = {}
+    for i, (kind, key) in enumerate(panels):
+        ax = fig.add_subplot(nrows, cols, i + 1)
+        for k, run in enumerate(runs):
+            colour, marker = f"C{k % 10}", MARKERS[k % len(MARKERS)]
+            steps, values = series(run["records"], "train", key)
+            if steps:  # a marker per run, so that runs drawn on top of each other still show
+                (h,) = ax.plot(
+                    steps,
+                    values,
+                    "-",
+                    color=colour,
+                    linewidth=1.2,
+                    marker=marker,
+                    markersize=3,
+                    markevery=max(1, len(steps) // 12),
+                    alpha=0.85,
+                )
+                handles.setdefault(f"{run['label']} train", h)
+            vsteps, vvalues = series(run["records"], "val", key)
+            if vsteps and kind == "loss":
+                (h,) = ax.plot(vsteps, vvalues, "--", marker=marker, markersize=4, color=colour)
+                handles.setdefault(f"{run['label']} val", h)
+        ax.set_title(PANEL_TITLES.get(key, f"logged term: {key}"), fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if key == "lr":
+            ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+        ax.grid(alpha=0.3)
+    fig.legend(  # outside the axes, right of the panels
+        list(handles.values()),
+        list(handles.keys()),
+        loc="upper right",
+        bbox_to_anchor=(1.0, 1 - 0.75 / height),
+        fontsize=8,
+    )
+    return _save(fig, Path(path))
+
+
+def write_tensorboard(records: list[dict[str, Any]], logdir: Path) -> Path:
+    """The same scalars as TensorBoard events (``train/<key>``, ``val/<key>``) in ``logdir``.
+
+    Uses ``torch.utils.tensorboard`` (needs the ``tensorboard`` package, the optional extra
+    ``geoworld[tensorboard]``); a previous event folder is replaced.
+    """
+    import shutil
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    if logdir.exists():
+        shutil.rmtree(logdir)
+    writer = SummaryWriter(log_dir=str(logdir))
+    try:
+        for r in records:
+            split = r.get("split", "train")
+            for k, v in r.items():
+                if k not in ("split", "step", "time") and _finite(v):
+                    writer.add_scalar(f"{split}/{k}", float(v), r["step"], walltime=r.get("time"))
+    finally:
+        writer.close()
+    return logdir
+
+
+def tensorboard_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+def write_stage_curves(out: Path, label: str | None = None) -> Path | None:
+    """``out/curves.png`` from ``out/metrics.jsonl`` (and TensorBoard events when asked).
+
+    Called by every training stage at its end. Returns the PNG path, or None when there is no
+    metrics file. A plotting failure is reported on stderr, never fails the stage.
+    """
+    metrics = Path(out) / METRICS_FILE
+    if not metrics.is_file():
+        return None
+    records = read_metrics(metrics)
+    stage = label or Path(out).name
+    try:
+        png = plot_curves(
+            [{"label": stage, "records": records}],
+            Path(out) / CURVES_FILE,
+            f"{stage} training curves — data: {metrics}",
+        )
+        if os.environ.get(TENSORBOARD_ENV) == "1":
+            write_tensorboard(records, Path(out) / TENSORBOARD_DIR)
+    except Exception as e:  # the trained model matters more than its picture
+        sys.stderr.write(f"warning: could not draw the curves of {metrics}: {e}\n")
+        return None
+    return png

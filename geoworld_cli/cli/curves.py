@@ -1,0 +1,125 @@
+"""``geoworld curves``: training curves of one or more runs, overlaid in one PNG per stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from geoworld_cli.cli.common import (
+    DEFAULT_RUN,
+    JsonOpt,
+    console,
+    handle_errors,
+    is_quiet,
+    print_json,
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("curves")(curves)
+
+
+@handle_errors
+def curves(
+    run: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--run",
+            help="Run whose training curves to draw; repeat it to overlay runs (one colour per "
+            f"run). Default: {DEFAULT_RUN}.",
+        ),
+    ] = None,
+    stage: Annotated[
+        list[str] | None,
+        typer.Option("--stage", help="Training stage(s) to draw: sft, grl (default: both)."),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Folder for curves-<stage>.png (default: RUN/curves of the first --run).",
+        ),
+    ] = None,
+    tensorboard: Annotated[
+        bool,
+        typer.Option(
+            "--tensorboard",
+            help="Also write TensorBoard events of each run's stages to RUN/<stage>/tensorboard "
+            "(needs the optional extra geoworld[tensorboard]).",
+        ),
+    ] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Overlay the train/val loss terms, lr, c, spread and grad norm of --run A --run B ...
+
+    Reads RUN/<stage>/metrics.jsonl of each run (a stage trained in a --from source is found
+    there too) and writes one PNG per stage.
+    """
+    from geoworld_cli.analysis.curves import (
+        METRICS_FILE,
+        TENSORBOARD_DIR,
+        plot_curves,
+        read_metrics,
+        tensorboard_available,
+        write_tensorboard,
+    )
+    from geoworld_cli.cli.common import open_run
+    from geoworld_cli.cli.tables import summary_table
+    from geoworld_cli.errors import ConfigError, RunError
+
+    paths = list(run) if run else [DEFAULT_RUN]
+    stages = list(stage) if stage else ["sft", "grl"]
+    bad = [s for s in stages if s not in ("sft", "grl")]
+    if bad:
+        raise ConfigError(f"--stage {bad[0]!r}: expected 'sft' or 'grl'")
+    if tensorboard and not tensorboard_available():
+        raise ConfigError(
+            "--tensorboard needs the tensorboard package: pip install 'geoworld[tensorboard]'"
+        )
+    runs = [open_run(p, create=False) for p in paths]
+    names = [r.root.name or str(r.root) for r in runs]
+    if len(set(names)) < len(names):
+        names = [str(r.root) for r in runs]
+    folder = out or runs[0].path("curves")
+    written = []
+    for s in stages:
+        series = []
+        for rd, name in zip(runs, names, strict=True):
+            try:
+                owner = rd.find(s)
+            except RunError:
+                continue
+            metrics = owner.path(s, METRICS_FILE)
+            if not metrics.is_file():
+                continue
+            records = read_metrics(metrics)
+            series.append({"label": name, "records": records, "metrics": metrics})
+            if tensorboard:
+                write_tensorboard(records, owner.path(s, TENSORBOARD_DIR))
+        if not series:
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        where = ", ".join(str(x["metrics"]) for x in series)
+        png = plot_curves(series, folder / f"curves-{s}.png", f"{s} training curves — {where}")
+        written.append({"stage": s, "png": str(png), "runs": [x["label"] for x in series]})
+    if not written:
+        raise RunError(
+            "no metrics.jsonl of a completed "
+            + "/".join(stages)
+            + " stage in "
+            + ", ".join(str(p) for p in paths)
+        )
+    if as_json:
+        print_json({"curves": written})
+        return
+    if is_quiet():
+        return
+    table = summary_table("training curves")
+    table.add_column("stage")
+    table.add_column("runs")
+    table.add_column("PNG")
+    for w in written:
+        table.add_row(w["stage"], ", ".join(w["runs"]), w["png"])
+    console.print(table)

@@ -1,0 +1,90 @@
+"""One table style for every summary the CLI prints, and the same tables as Markdown.
+
+:func:`summary_table` makes a Rich table in the house style (title left, bold header, light
+rules); :func:`table_markdown` renders any such table as a GitHub Markdown table so the command
+can write exactly what it printed to a file; :func:`results_table` is the SR / mAcc / mIoU table
+that ``evaluate`` and ``demo`` print from a report (``evaluation/gather.py`` shape).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich import box
+from rich.table import Table
+
+
+def summary_table(title: str, caption: str | None = None, show_header: bool = True) -> Table:
+    """A Rich table in the house style; ``caption`` only when there is something to say."""
+    return Table(
+        title=title,
+        caption=caption or None,
+        box=box.SIMPLE_HEAVY,
+        header_style="bold",
+        title_justify="left",
+        caption_justify="left",
+        show_header=show_header,
+    )
+
+
+def _plain(cell: Any) -> str:
+    from rich.text import Text
+
+    text = cell.plain if isinstance(cell, Text) else Text.from_markup(str(cell)).plain
+    return text.replace("\n", " ").replace("|", "\\|")
+
+
+def table_markdown(table: Table) -> str:
+    """The table as Markdown: ``**title**``, a header row, the rows, and the caption."""
+    cols = table.columns
+    header = [_plain(c.header) for c in cols]
+    align = ["---:" if c.justify == "right" else "---" for c in cols]
+    cells = [list(c.cells) for c in cols]
+    lines = [f"**{_plain(table.title)}**", ""] if table.title else []
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "|".join(align) + "|")
+    for i in range(table.row_count):
+        lines.append("| " + " | ".join(_plain(col[i]) for col in cells) + " |")
+    if table.caption:
+        lines += ["", _plain(table.caption)]
+    return "\n".join(lines) + "\n"
+
+
+def fmt_metric(m: dict[str, Any] | None, key: str) -> str:
+    """A cell of the results table: "12.34", or "12.34 ± 1.20" for a seed group."""
+    if not m or m.get(key) is None:
+        return "–"
+    std = m.get(f"{key}_std")
+    return f"{m[key]:.2f}" if std is None else f"{m[key]:.2f} ± {std:.2f}"
+
+
+def results_table(report: dict[str, Any]) -> Table:
+    """SR / mAcc / mIoU per horizon, one row per method (seed groups: mean ± std, n seeds),
+    with a column for each setting that differs between the rows."""
+    from rich.markup import escape
+
+    title = (
+        f"procedure planning (percent; mIoU: {report['miou_mode']}, mAcc: {report['macc_mode']})"
+    )
+    settings = report.get("setting_columns", [])
+    seeded = any(row.get("seeds", 1) > 1 for row in report["rows"])
+    caption = "mean ± std over training seeds; n = seeds" if seeded else None
+    table = summary_table(title, caption)
+    table.add_column("method", no_wrap=True)
+    for name in settings:
+        table.add_column(name, no_wrap=True)
+    if seeded:
+        table.add_column("n", justify="right")
+    for h in report["horizons"]:
+        for name in ("SR", "mAcc", "mIoU"):
+            table.add_column(f"T={h}\n{name}", justify="right")
+    for row in report["rows"]:
+        cells = [escape(row["label"])]
+        cells += [escape(str(row.get("settings", {}).get(name, "–"))) for name in settings]
+        if seeded:
+            cells.append(str(row.get("seeds", 1)))
+        for h in report["horizons"]:
+            m = row["horizons"].get(str(h))
+            cells += [fmt_metric(m, k) for k in ("sr", "macc", "miou")]
+        table.add_row(*cells)
+    return table

@@ -1,0 +1,97 @@
+"""Training curves: every training stage leaves curves.png, a .log, optional TensorBoard events;
+``geoworld curves`` overlays runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_training import base_run, new_run, sft_cfg  # noqa: F401  (base_run is a fixture)
+from typer.testing import CliRunner
+
+from geoworld_cli.analysis.curves import loss_terms, read_metrics, series
+from geoworld_cli.cli.app import app
+from geoworld_cli.training.grl import GRLConfig, run_grl
+from geoworld_cli.training.sft import run_sft
+
+runner = CliRunner()
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == PNG
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def test_every_training_stage_leaves_its_curves(tmp_path, base_run):  # noqa: F811
+    run = new_run(tmp_path, base_run)
+    run_sft(run, sft_cfg(max_steps=6), progress=False)
+    gcfg = GRLConfig(horizon=3, batch_size=8, max_steps=4, log_every=2, device="cpu")
+    gcfg.validate()
+    run_grl(run, gcfg, progress=False)
+    for stage in ("sft", "grl"):
+        png = run.path(stage, "curves.png")
+        w, h = _png_size(png)
+        assert w > 400 and h > 300
+        assert run.stage_state(stage) == ("up to date", "")  # drawn before the fingerprint
+        assert run.record(stage)["outputs"].count(f"{stage}/curves.png") == 1
+    recs = read_metrics(run.path("sft", "metrics.jsonl"))
+    terms = loss_terms(recs)
+    assert terms[0] == "loss" and {"tf", "rollout"} <= set(terms)
+    steps, values = series(recs, "train", "loss")
+    expected = [r["loss"] for r in recs if r["split"] == "train"]
+    assert steps == [2, 4, 6] and values == expected
+
+
+def test_series_drops_non_finite_values_and_other_splits():
+    recs = [
+        {"split": "train", "step": 1, "loss": 1.0, "c": 1.0},
+        {"split": "train", "step": 2, "loss": float("nan"), "c": 0.9},
+        {"split": "val", "step": 2, "loss": 0.5},
+        {"split": "train", "step": 3, "loss": 0.25, "c": 0.8, "samples_per_s": 9.0},
+    ]
+    assert series(recs, "train", "loss") == ([1, 3], [1.0, 0.25])
+    assert series(recs, "val", "loss") == ([2], [0.5])
+    assert loss_terms(recs) == ["loss"]  # c has its own panel, samples/s is bookkeeping
+
+
+def test_cli_training_writes_a_log_tensorboard_and_an_overlay(tmp_path, base_run):  # noqa: F811
+    pytest.importorskip("tensorboard", reason="the optional extra geoworld[tensorboard]")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    args = ["--preset", "tiny", "--window", "4", "--batch-size", "8", "--max-steps", "4"]
+    args += ["--log-every", "2", "--device", "cpu", "--no-progress", "--from", str(base_run)]
+    runs = []
+    for name, lam in (("a", "0.25"), ("b", "0.75")):
+        run = tmp_path / name
+        res = runner.invoke(
+            app, ["sft", "--run", str(run), "--lambda", lam, "--tensorboard", *args]
+        )
+        assert res.exit_code == 0, res.output
+        runs.append(run)
+    log = (runs[0] / "sft" / "sft.log").read_text()
+    assert "final val loss" in log and "\x1b[" not in log and log.startswith("==> ")
+    ea = EventAccumulator(str(runs[0] / "sft" / "tensorboard"))
+    ea.Reload()
+    recs = read_metrics(runs[0] / "sft" / "metrics.jsonl")
+    logged = [(e.step, e.value) for e in ea.Scalars("train/loss")]
+    want = [(r["step"], r["loss"]) for r in recs if r["split"] == "train"]
+    assert [s for s, _ in logged] == [s for s, _ in want]
+    assert np.allclose([v for _, v in logged], [v for _, v in want], rtol=1e-6)
+    # a rerun is up to date and appends to the log
+    res = runner.invoke(app, ["sft", "--run", str(runs[0]), "--lambda", "0.25", *args])
+    assert res.exit_code == 0 and "up to date" in res.output
+    assert (runs[0] / "sft" / "sft.log").read_text().count("==> ") == 2
+
+    out = tmp_path / "overlay"
+    cmd = ["curves", "--run", str(runs[0]), "--run", str(runs[1]), "--out", str(out), "--json"]
+    res = runner.invoke(app, cmd)
+    assert res.exit_code == 0, res.output
+    written = json.loads(res.stdout)["curves"]
+    assert written == [{"stage": "sft", "png": str(out / "curves-sft.png"), "runs": ["a", "b"]}]
+    assert _png_size(out / "curves-sft.png")[0] > 400
+    res = runner.invoke(app, ["curves", "--run", str(tmp_path / "a"), "--stage", "grl"])
+    assert res.exit_code == 2 and "no metrics.jsonl" in res.output

@@ -16,8 +16,11 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    is_quiet,
+    open_run,
     print_json,
 )
+from geoworld_cli.cli.tables import comparison_table, results_table
 
 RunsOpt = Annotated[
     list[Path] | None,
@@ -25,8 +28,9 @@ RunsOpt = Annotated[
         "--run",
         envvar="GEOWORLD_RUN",
         help="Run directory whose plans to evaluate; repeat it to put several runs (e.g. one "
-        "per geometry) in one table. The results are written into the FIRST run "
-        f"(RUN/eval/). Default: {DEFAULT_RUN} (env GEOWORLD_RUN).",
+        "per geometry, or every run of a sweep) in one table. The stage is recorded in the "
+        f"FIRST run; results go to RUN/eval/ unless --out. Default: {DEFAULT_RUN} "
+        "(env GEOWORLD_RUN).",
     ),
 ]
 
@@ -63,6 +67,36 @@ def evaluate(
             help="mAcc: micro (per-step accuracy, the default) or macro_precision (P3IV).",
         ),
     ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Folder for results.md / results.json (default: FIRST-RUN/eval)."
+        ),
+    ] = None,
+    compare: Annotated[
+        tuple[str, str] | None,
+        typer.Option(
+            "--compare",
+            help="Two rows A B (each a label as printed, e.g. 'GeoWorld SFT', or a 1-based row "
+            "number such as 3): the paired bootstrap 95% interval of A − B in SR / mAcc / mIoU "
+            "over their common episodes (more pairs: compare = [[A, B], ...] in the recipe's "
+            "[evaluate] table).",
+        ),
+    ] = None,
+    default_compare: Annotated[
+        bool | None,
+        typer.Option(
+            "--default-compare/--no-default-compare",
+            help="Also compare hyperbolic − Euclidean for each pair of rows alike but in "
+            "geometry (default on).",
+        ),
+    ] = None,
+    resamples: Annotated[
+        int | None, typer.Option("--resamples", help="Bootstrap resamples (default 10000).")
+    ] = None,
+    bootstrap_seed: Annotated[
+        int | None, typer.Option("--bootstrap-seed", help="Seed of the bootstrap's generator.")
+    ] = None,
     from_run: FromOpt = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
@@ -71,26 +105,36 @@ def evaluate(
     """Gather the plans of every --run and write RUN/eval/results.md and results.json.
 
     Rows are method and checkpoint (Random, Retrieval, Euclidean SFT, Euclidean SFT+GRL,
-    GeoWorld SFT, GeoWorld SFT+GRL, Oracle, ...), columns SR / mAcc / mIoU per horizon; the
-    files also hold a per-task breakdown and the model-vs-search error split of failed plans.
-    A --from run is the source of every --run (where their sft/grl stages may live).
+    GeoWorld SFT, GeoWorld SFT+GRL, Oracle, ...), columns the settings that differ between the
+    runs and SR / mAcc / mIoU per horizon. Runs that differ only by seed are one row (mean ±
+    std over seeds, n seeds). Paired bootstrap intervals compare rows (--compare, and
+    hyperbolic − Euclidean by default). The files also hold a per-task breakdown and the
+    model-vs-search error split. A --from run is the source of every --run (where their
+    sft/grl stages may live); without it each run's recorded source is used.
     """
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
-    from geoworld_cli.run import RunDir
 
     paths = list(run) if run else [DEFAULT_RUN]
-    source = RunDir(from_run, create=False) if from_run is not None else None
-    runs = [RunDir(p, source=source, create=False) for p in paths]
+    runs = [open_run(p, from_run, create=False) for p in paths]
     recipe = load_recipe(config)
+    overrides = {
+        "miou": miou,
+        "batch_size": batch_size,
+        "macc": macc,
+        "compare": [list(compare)] if compare else None,
+        "default_compare": default_compare,
+        "resamples": resamples,
+        "bootstrap_seed": bootstrap_seed,
+    }
     cfg = build_config(
         EvaluateConfig,
         recipe_section(recipe, "evaluate", str(config)),
-        {"miou": miou, "batch_size": batch_size, "macc": macc},
+        {k: v for k, v in overrides.items() if v is not None},
         source=str(config),
         section="evaluate",
     )
-    result = run_evaluate(runs, cfg, force=force)
+    result = run_evaluate(runs, cfg, force=force, out=out)
     if as_json:
         print_json(
             {
@@ -101,30 +145,13 @@ def evaluate(
             }
         )
         return
+    if is_quiet():
+        return
     if result.skipped:
         err_console.print(
             "[green]evaluate[/] is up to date (same config and plans); use --force to rerun it"
         )
-    console.print(_results_table(result.report))
+    console.print(results_table(result.report))
+    if result.report.get("comparisons"):
+        console.print(comparison_table(result.report))
     console.print(f"wrote {result.markdown_path} and {result.json_path}", soft_wrap=True)
-
-
-def _results_table(report: dict):
-    from rich.markup import escape
-    from rich.table import Table
-
-    title = (
-        f"procedure planning (percent; mIoU: {report['miou_mode']}, mAcc: {report['macc_mode']})"
-    )
-    table = Table(title=title)
-    table.add_column("method", no_wrap=True)
-    for h in report["horizons"]:
-        for name in ("SR", "mAcc", "mIoU"):
-            table.add_column(f"T={h}\n{name}", justify="right")
-    for row in report["rows"]:
-        cells = [escape(row["label"])]
-        for h in report["horizons"]:
-            m = row["horizons"].get(str(h))
-            cells += [f"{m[k]:.2f}" if m else "–" for k in ("sr", "macc", "miou")]
-        table.add_row(*cells)
-    return table

@@ -51,11 +51,11 @@ def table_markdown(table: Table) -> str:
 
 
 def fmt_metric(m: dict[str, Any] | None, key: str) -> str:
-    """A cell of the results table: "12.34", or "12.34 ± 1.20" for a seed group."""
+    """A cell of the results table: "12.34", or "12.34" over "±1.20" for a seed group."""
     if not m or m.get(key) is None:
         return "–"
     std = m.get(f"{key}_std")
-    return f"{m[key]:.2f}" if std is None else f"{m[key]:.2f} ± {std:.2f}"
+    return f"{m[key]:.2f}" if std is None else f"{m[key]:.2f}\n±{std:.2f}"
 
 
 def results_table(report: dict[str, Any]) -> Table:
@@ -86,5 +86,34 @@ def results_table(report: dict[str, Any]) -> Table:
         for h in report["horizons"]:
             m = row["horizons"].get(str(h))
             cells += [fmt_metric(m, k) for k in ("sr", "macc", "miou")]
+        table.add_row(*cells)
+    return table
+
+
+def comparison_table(report: dict[str, Any]) -> Table:
+    """The paired comparisons: A − B with its bootstrap interval per metric and horizon."""
+    from rich.markup import escape
+
+    b = report.get("bootstrap", {})
+    table = summary_table(
+        "paired comparisons A − B (percentage points)",
+        f"paired bootstrap over common episodes: {b.get('resamples', 0):,} resamples, seed "
+        f"{b.get('seed')}, {100 * b.get('level', 0.95):.0f}% percentile interval",
+    )
+    for name in ("A", "B"):
+        table.add_column(name)
+    table.add_column("T", justify="right")
+    table.add_column("episodes", justify="right")
+    for name in ("ΔSR", "ΔmAcc", "ΔmIoU"):
+        table.add_column(f"{name}\n[95% CI]", justify="right")
+    for c in report["comparisons"]:
+        cells = [escape(c["a"]), escape(c["b"]), str(c["horizon"]), str(c["episodes"])]
+        for k in ("sr", "macc", "miou"):
+            res = c["metrics"].get(k)
+            if res is None:
+                cells.append("–")
+                continue
+            lo, hi = res["ci"]
+            cells.append(f"{res['diff']:+.2f}\n[{lo:+.2f}, {hi:+.2f}]")
         table.add_row(*cells)
     return table

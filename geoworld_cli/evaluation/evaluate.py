@@ -8,7 +8,7 @@ when a plan is rerun.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,13 +30,29 @@ class EvaluateConfig:
         conventions: required by "batch", optional for "cumulative" (sets then reset per
         batch; without it they accumulate over the whole test set), meaningless otherwise.
     macc: "micro" per-step accuracy (the default) or "macro_precision" (P3IV's "mAcc").
+    compare: pairs [A, B] of row selectors (a label as printed, or a 1-based row number) whose
+        paired bootstrap interval of A − B is reported; default_compare adds hyperbolic −
+        Euclidean for every pair of rows alike but in geometry. resamples / bootstrap_seed:
+        the bootstrap's resamples and generator seed (``evaluation/bootstrap.py``).
     """
 
     miou: Literal["sequence", "batch", "cumulative", "bitwise"] = "sequence"
     batch_size: int | None = None
     macc: Literal["micro", "macro_precision"] = "micro"
+    compare: list[list[str]] = field(default_factory=list)
+    default_compare: bool = True
+    resamples: int = 10_000
+    bootstrap_seed: int = 0
 
     def validate(self) -> None:
+        for pair in self.compare:
+            check(
+                isinstance(pair, list | tuple) and len(pair) == 2,
+                "compare",
+                pair,
+                "pairs of two row selectors [A, B]",
+            )
+        check(self.resamples >= 100, "resamples", self.resamples, "an integer >= 100")
         if self.batch_size is not None:
             check(self.batch_size >= 1, "batch_size", self.batch_size, "a positive integer")
             if self.miou not in ("batch", "cumulative"):
@@ -63,8 +79,11 @@ def plan_inputs(runs: list[RunDir]) -> dict[str, Path]:
     return {f"{ps.run.root}:{ps.key}": ps.folder for run in runs for ps in find_plan_sets(run)}
 
 
-def run_evaluate(runs: list[RunDir], cfg: EvaluateConfig, force: bool = False) -> EvaluateResult:
-    """Evaluate every completed plan stage of ``runs``; write into ``runs[0]/eval/``."""
+def run_evaluate(
+    runs: list[RunDir], cfg: EvaluateConfig, force: bool = False, out: Path | None = None
+) -> EvaluateResult:
+    """Evaluate every completed plan stage of ``runs``; write into ``out`` (default
+    ``runs[0]/eval/``). The stage is recorded in the first run's manifest either way."""
     if not runs:
         raise RunError("evaluate needs at least one --run")
     roots = [r.root.resolve() for r in runs]
@@ -77,7 +96,16 @@ def run_evaluate(runs: list[RunDir], cfg: EvaluateConfig, force: bool = False) -
     target = runs[0]
 
     def body(ctx) -> dict[str, Any]:
-        report = build_report(runs, miou=cfg.miou, batch_size=cfg.batch_size, macc=cfg.macc)
+        report = build_report(
+            runs,
+            miou=cfg.miou,
+            batch_size=cfg.batch_size,
+            macc=cfg.macc,
+            compare=[(a, b) for a, b in cfg.compare],
+            default_compare=cfg.default_compare,
+            resamples=cfg.resamples,
+            bootstrap_seed=cfg.bootstrap_seed,
+        )
         atomic_write_json(ctx.out / "results.json", report)
         atomic_write_text(ctx.out / "results.md", render_markdown(report))
         return {
@@ -89,8 +117,9 @@ def run_evaluate(runs: list[RunDir], cfg: EvaluateConfig, force: bool = False) -
             "results_json": str(ctx.out / "results.json"),
         }
 
-    outcome = execute_stage(target, STAGE_KEY, cfg, inputs, body, force=force, out_dir=OUT_DIR)
-    out = target.path(OUT_DIR)
+    out_dir = str(Path(out).resolve()) if out is not None else OUT_DIR
+    outcome = execute_stage(target, STAGE_KEY, cfg, inputs, body, force=force, out_dir=out_dir)
+    out = target.path(out_dir)
     md_path, json_path = out / "results.md", out / "results.json"
     report = json.loads(json_path.read_text())
     return EvaluateResult(

@@ -360,13 +360,17 @@ def run_plan(
         folder = world_folder(load_dataset_table(extract_dir / "dataset.parquet"))
         inputs["world"] = folder / WORLD_FILE
         inputs["states"] = folder / STATES_FILE
+    from geoworld_cli.evaluation.identity import plan_identity
+
+    identity = plan_identity(run, cfg)  # what the stage is, as data (summary.json "identity")
     sets = []
     for h in cfg.horizons:
         key = cfg.stage_key(h)
         out_dir = f"plans/{cfg.stage_name(h)}"
 
         def body(ctx, h=h, key=key) -> dict[str, Any]:
-            return _plan_horizon(ctx.out, cfg, h, key, inputs, progress)
+            ident = {**identity, "horizon": h}
+            return _plan_horizon(ctx.out, cfg, h, key, inputs, progress, ident)
 
         outcome = execute_stage(
             run, key, cfg.stage_config(h), inputs, body, force=force, out_dir=out_dir
@@ -504,6 +508,7 @@ def _plan_horizon(
     key: str,
     inputs: dict[str, Path],
     progress: Progress | None,
+    identity: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from geoworld_cli.data.features import FeatureStore
 
@@ -553,7 +558,7 @@ def _plan_horizon(
     if "retrieved" in extra:
         ids = planner.train_ids
         extra["retrieved"] = [ids[i] for i in extra["retrieved"].tolist()]
-    meta = {"stage": key, "config": cfg.stage_config(horizon), **info}
+    meta = {"stage": key, "config": cfg.stage_config(horizon), "identity": identity, **info}
     write_plans(out / "plans.parquet", episodes, pred, gt, e_pred, e_gt, extra, meta)
 
     summary: dict[str, Any] = {
@@ -574,6 +579,7 @@ def _plan_horizon(
         "config": cfg.stage_config(horizon),
         "performance": {k: getattr(cfg, k) for k in PERFORMANCE_FIELDS},
         **info,
+        "identity": identity,
     }
     summary["metrics"] = quick_metrics(pred, gt)
     if e_pred is not None:

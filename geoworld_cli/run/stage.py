@@ -51,6 +51,14 @@ def inputs_fingerprints(
     return {name: input_record(p, root) for name, p in inputs.items()}
 
 
+def _in_run(path: Path, root: Path) -> str:
+    """``path`` relative to the run root, or absolute when it lies outside (``--out``)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return str(path.resolve())
+
+
 def _config_device(config: Any) -> str | None:
     device = config.get("device") if isinstance(config, dict) else None
     return device if isinstance(device, str) else None
@@ -131,11 +139,11 @@ def execute_stage(
             ended_at=now_iso(),
             duration_s=round(time.time() - started, 3),
             outputs=sorted(
-                p.relative_to(run.root).as_posix()
+                _in_run(p, run.root)
                 for p in out.rglob("*")
                 if p.is_file() and not p.name.startswith(".")
             ),
-            out_dir=out.relative_to(run.root).as_posix(),
+            out_dir=_in_run(out, run.root),
             outputs_fingerprint=path_fingerprint(out),
             result=result,
             traceback=None,

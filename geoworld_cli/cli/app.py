@@ -18,6 +18,7 @@ from geoworld_cli.cli import (
     landscape,
     plan,
     status,
+    sweep,
     synth,
     train,
 )
@@ -78,6 +79,7 @@ for module in (
     status,
     demo,
     curves,
+    sweep,
 ):
     module.register(app)
 

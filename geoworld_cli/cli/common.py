@@ -117,18 +117,28 @@ def open_run(run: Path, from_run: Path | None = None, create: bool = True):
     """The RunDir for ``--run`` (created if needed) with ``--from`` as its source.
 
     The first ``--from`` given to a run is recorded in its manifest (key ``source``) and used by
-    its later stages when they are given none.
+    its later stages when they are given none; a source's own recorded source is followed too.
     """
     from geoworld_cli.run import RunDir
 
     if from_run is None and Path(run).is_dir():
         from_run = RunDir(run, create=False).recorded_source()
-        source = RunDir(from_run, create=False) if from_run is not None else None
-        return RunDir(run, source=source, create=create)
-    source = RunDir(from_run, create=False) if from_run is not None else None
+    source = _source_chain(from_run) if from_run is not None else None
     rd = RunDir(run, source=source, create=create)
     if source is not None and create:
         rd.record_source(source)
+    return rd
+
+
+def _source_chain(path: Path, seen: frozenset = frozenset()):
+    """``RunDir(path)`` whose ``source`` is its recorded source, recursively (no cycles)."""
+    from geoworld_cli.run import RunDir
+
+    rd = RunDir(path, create=False)
+    key = str(rd.root.resolve())
+    parent = rd.recorded_source()
+    if parent is not None and str(parent.resolve()) not in seen | {key} and parent.is_dir():
+        rd.source = _source_chain(parent, seen | {key})
     return rd
 
 

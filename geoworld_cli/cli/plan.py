@@ -21,6 +21,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    is_quiet,
     open_run,
     print_json,
 )
@@ -175,7 +176,7 @@ def plan(
     prior_keys = ("prior_weight", "prior_smoothing", "prior_start")
     rd = open_run(run, from_run)
     results, gaps = [], []
-    with _Progress(progress and not as_json) as bar:
+    with _Progress(progress and not as_json and not is_quiet()) as bar:
         for m in methods:
             uses_model = m in ("cem", "exhaustive")
             # A recipe's or the command line's checkpoint applies to the model methods only.
@@ -250,7 +251,8 @@ def plan(
             }
         )
         return
-    _print_tables(results, gaps, run)
+    if not is_quiet():
+        _print_tables(results, gaps, run)
 
 
 class _Progress:
@@ -282,7 +284,6 @@ class _Progress:
 
 
 def _print_tables(results: list, gaps: list, run: Any) -> None:
-    from rich.table import Table
 
     def fmt(value: Any, spec: str = ".2f") -> str:
         return "-" if value is None else format(value, spec)
@@ -292,7 +293,10 @@ def _print_tables(results: list, gaps: list, run: Any) -> None:
             return "-"
         return f"{value:.0f}" if value >= 100 else f"{value:.1f}"
 
-    table = Table(title=f"plans — run {run}", caption="* up to date (not rerun)")
+    from geoworld_cli.cli.tables import summary_table
+
+    caption = "* up to date (not rerun)" if any(s.skipped for s in results) else None
+    table = summary_table(f"plans — run {run}", caption)
     cols = ("method", "ckpt", "T", "n", "SR", "mAcc", "mIoU", "ep/s", "E(pred)", "E(gt)")
     for col in cols:
         left = col in ("method", "ckpt")
@@ -314,7 +318,7 @@ def _print_tables(results: list, gaps: list, run: Any) -> None:
         )
     console.print(table)
     if gaps:
-        gt = Table(title="CEM search gap (vs exhaustive search)")
+        gt = summary_table("CEM search gap (vs exhaustive search)")
         for col in ("checkpoint", "T", "n", "optimum found", "same plan", "E ratio"):
             gt.add_column(col, justify="right")
         for g in gaps:

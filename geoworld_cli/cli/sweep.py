@@ -1,0 +1,232 @@
+"""``geoworld sweep``: a grid of overrides × seeds on one shared extract, run and tabulated.
+
+    geoworld sweep --root runs/lambda --from runs/base --set sft.lam=0.25,0.5,0.75 \\
+        --set grl.beta=0,0.1 --seeds 3 [--jobs N] [--json]
+    geoworld sweep --recipe pipelines/sweep_lambda.toml
+
+Every point of the grid is one run ``ROOT/<name>``; its stages (sft → grl → plan by default)
+run one after the other, N runs at a time with ``--jobs N``. Rerun the same command after an
+interruption: finished stages are skipped. The sweep ends with ``geoworld evaluate`` over all
+its runs (plus the source run's own plans, e.g. baselines): one table with a column per swept
+setting and seeds aggregated, written to ``ROOT/eval/``.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from geoworld_cli.cli.common import (
+    JsonOpt,
+    console,
+    err_console,
+    handle_errors,
+    is_quiet,
+    print_json,
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(sweep)
+
+
+def _run_in_process(args: list[str]) -> int:
+    """Run ``geoworld ARGS`` in this process; its exit code."""
+    import os
+
+    from geoworld_cli.cli.app import app
+    from geoworld_cli.cli.common import QUIET_ENV
+
+    quiet, env = console.quiet, os.environ.get(QUIET_ENV)
+    try:
+        code = app(args=args, prog_name="geoworld", standalone_mode=False)
+    except SystemExit as e:
+        code = e.code
+    except typer.Exit as e:
+        code = e.exit_code
+    finally:  # the stage's --quiet must not silence the sweep's own table
+        console.quiet = quiet
+        if env is None:
+            os.environ.pop(QUIET_ENV, None)
+        else:
+            os.environ[QUIET_ENV] = env
+    return int(code or 0)
+
+
+def _run_subprocess(args: list[str], log: Path) -> int:
+    import subprocess
+    import sys
+
+    with open(log, "a", encoding="utf-8") as f:
+        proc = subprocess.run(
+            [sys.executable, "-m", "geoworld_cli", *args], stdout=f, stderr=subprocess.STDOUT
+        )
+    return proc.returncode
+
+
+@handle_errors
+def sweep(
+    root: Annotated[
+        Path | None, typer.Option("--root", help="Folder of the sweep's runs (ROOT/<name>).")
+    ] = None,
+    from_run: Annotated[
+        Path | None,
+        typer.Option(
+            "--from", help="Run with the shared extract (and the SFT, for a GRL-only sweep)."
+        ),
+    ] = None,
+    recipe: Annotated[
+        Path | None,
+        typer.Option(
+            "--recipe",
+            "--config",
+            help="TOML recipe: a [sweep] table (root, from, grid, variants, seeds, stages, jobs) "
+            "and the base [sft] / [grl] / [plan] tables of every run.",
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="A swept setting and its values, e.g. sft.lam=0.25,0.5 or grl.beta=0,0.1 "
+            "(config field names; the CLI spelling sft.lambda works too). Repeat for a grid.",
+        ),
+    ] = None,
+    seeds: Annotated[
+        int | None, typer.Option("--seeds", help="Seeds 0..N-1 per point (every stage's seed).")
+    ] = None,
+    stage: Annotated[
+        list[str] | None,
+        typer.Option("--stage", help="Stages per run, in order (default: sft, grl, plan)."),
+    ] = None,
+    jobs: Annotated[
+        int | None, typer.Option("--jobs", help="Runs at a time (default 1, in this process).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="List the runs and their commands; run nothing.")
+    ] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Expand a grid of settings × seeds into runs, run them, and print one results table."""
+    import threading
+
+    from geoworld_cli.config import load_recipe
+    from geoworld_cli.errors import ConfigError, StageFailed
+    from geoworld_cli.run.atomic import atomic_write_json, atomic_write_text
+    from geoworld_cli.run.sweep import (
+        RECIPE_FILE,
+        STATE_FILE,
+        spec_from,
+        stage_command,
+        toml_text,
+    )
+
+    base = load_recipe(recipe)
+    spec = spec_from(base, str(recipe or "sweep"), root, from_run, set_ or [], seeds, stage)
+    n_jobs = jobs if jobs is not None else int(base.get("sweep", {}).get("jobs", 1))
+    if n_jobs < 1:
+        raise ConfigError(f"--jobs {n_jobs}: expected an integer >= 1")
+    if spec.source is not None and not spec.source.is_dir():
+        raise ConfigError(f"--from {spec.source}: no such run directory")
+    points = spec.points()
+    spec.root.mkdir(parents=True, exist_ok=True)
+    plan = []
+    for p in points:
+        run = spec.root / p.name
+        commands = [stage_command(s, run, run / RECIPE_FILE, spec.source) for s in spec.stages]
+        plan.append({"name": p.name, "run": str(run), "overrides": p.overrides, "cmds": commands})
+    if dry_run:
+        if as_json:
+            print_json({"root": str(spec.root), "runs": plan})
+        else:
+            for item in plan:
+                for cmd in item["cmds"]:
+                    console.print("geoworld " + " ".join(cmd), highlight=False, soft_wrap=True)
+        return
+
+    state_lock = threading.Lock()
+    state: dict[str, Any] = {
+        "root": str(spec.root),
+        "from": str(spec.source) if spec.source else None,
+        "grid": spec.grid,
+        "variants": spec.variants,
+        "seeds": spec.seeds,
+        "stages": spec.stages,
+        "runs": {item["name"]: {"status": "pending"} for item in plan},
+    }
+    state_path = spec.root / STATE_FILE
+
+    def save(name: str, **fields: Any) -> None:
+        with state_lock:
+            state["runs"][name].update(fields)
+            atomic_write_json(state_path, state)
+
+    def execute(item: dict[str, Any], point) -> bool:
+        run = Path(item["run"])
+        run.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run / RECIPE_FILE, toml_text(spec.run_recipe(point)))
+        save(item["name"], status="running")
+        for cmd in item["cmds"]:
+            code = _run_in_process(cmd) if n_jobs == 1 else _run_subprocess(cmd, run / "sweep.log")
+            if code == 130:
+                raise KeyboardInterrupt
+            if code != 0:
+                save(item["name"], status="failed", failed_stage=cmd[1], exit_code=code)
+                if not as_json:
+                    err_console.print(
+                        f"[red]{item['name']}[/]: {cmd[1]} failed (exit {code}); "
+                        f"see {run}/{cmd[1]} and `geoworld status --run {run}`",
+                        highlight=False,
+                    )
+                return False
+        save(item["name"], status="done")
+        if not as_json and not is_quiet():
+            err_console.print(f"[green]done[/] {item['name']}", highlight=False)
+        return True
+
+    atomic_write_json(state_path, state)
+    if n_jobs == 1:
+        ok = [execute(item, p) for item, p in zip(plan, points, strict=True)]
+    else:
+        with ThreadPoolExecutor(max_workers=n_jobs) as pool:
+            ok = list(pool.map(execute, plan, points))
+    table = _evaluate(
+        spec, [Path(item["run"]) for item, good in zip(plan, ok, strict=True) if good]
+    )
+    if as_json:
+        print_json({"root": str(spec.root), "state": state, "evaluate": table})
+    elif not is_quiet() and table is not None:
+        from geoworld_cli.cli.tables import comparison_table, results_table
+
+        console.print(results_table(table["report"]))
+        if table["report"].get("comparisons"):
+            console.print(comparison_table(table["report"]))
+        console.print(f"wrote {table['results_md']}", soft_wrap=True)
+    failed = [item["name"] for item, good in zip(plan, ok, strict=True) if not good]
+    if failed:
+        raise StageFailed(f"{len(failed)} of {len(plan)} sweep runs failed: " + ", ".join(failed))
+
+
+def _evaluate(spec: Any, runs: list[Path]) -> dict[str, Any] | None:
+    """``evaluate`` over the runs that finished (and the source's own plans) -> ROOT/eval."""
+    from geoworld_cli.cli.common import open_run
+    from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
+    from geoworld_cli.evaluation.gather import find_plan_sets
+
+    rds = [open_run(r, create=False) for r in runs]
+    rds = [rd for rd in rds if find_plan_sets(rd)]
+    if spec.source is not None:
+        src = open_run(spec.source, create=False)
+        if find_plan_sets(src):
+            rds.append(src)
+    if not rds:
+        return None
+    result = run_evaluate(rds, EvaluateConfig(), out=spec.root / "eval")
+    return {
+        "results_md": str(result.markdown_path),
+        "results_json": str(result.json_path),
+        "report": result.report,
+    }

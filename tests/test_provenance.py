@@ -159,3 +159,19 @@ def test_the_first_from_is_remembered(tmp_path):
     given = open_run(tmp_path / "child", other.root)  # another --from wins for that stage
     assert given.source.root == other.root
     assert RunDir(tmp_path / "child").recorded_source() == base.root.resolve()
+
+
+def test_status_reasons_read_at_80_columns_and_quiet_and_completion(tmp_path):
+    src = tmp_path / "in.txt"
+    src.write_text("a")
+    run = RunDir(tmp_path / "run")
+    execute_stage(run, "extract", Cfg(), {"annotations": src}, _write)
+    src.write_text("changed")
+    res = runner.invoke(app, ["status", "--run", str(run.root)], env={"COLUMNS": "80"})
+    assert res.exit_code == 0
+    assert max(len(line) for line in res.output.splitlines()) <= 80
+    assert "[1] extract stale: inputs changed: annotations" in res.output
+    res = runner.invoke(app, ["--quiet", "status", "--run", str(run.root)])
+    assert res.exit_code == 0 and res.output == ""
+    res = runner.invoke(app, ["--help"])
+    assert "--install-completion" in res.output and "--keep-stale-code" in res.output

@@ -718,7 +718,9 @@ def _write_landscapes(out: Path, landscapes: list[dict[str, Any]]) -> dict[str, 
             }
             for e in landscapes
         ]
-        path = plots.plot_landscapes(panels, out / f"energy_{kind}.png", title)
+        path = plots.plot_landscapes(
+            panels, out / f"energy_{kind}.png", title, source=str(out / "landscape.json")
+        )
         files[path.name] = str(path)
     return files
 
@@ -729,7 +731,9 @@ def _write_delta(
     from geoworld_cli.analysis import plots
 
     atomic_write_json(out / "delta.json", {"latent": deltas, "features": features})
-    path = plots.plot_delta_histogram(deltas + features, out / "delta_hist.png")
+    path = plots.plot_delta_histogram(
+        deltas + features, out / "delta_hist.png", source=str(out / "delta.json")
+    )
     return {"delta.json": str(out / "delta.json"), path.name: str(path)}
 
 
@@ -764,7 +768,9 @@ def _write_curvature(
     # Only the ball has a curvature to follow (the flat model logs c = 0 throughout).
     curved = [c for c in curvature if c["geometry"] != "euclidean"]
     if any(p["steps"] for c in curved for p in c["phases"]):
-        path = plots.plot_curvature(curved, out / "curvature.png")
+        path = plots.plot_curvature(
+            curved, out / "curvature.png", source=str(out / "curvature.json")
+        )
         files[path.name] = str(path)
     else:
         notes.append("no curvature values of a hyperbolic model in metrics.jsonl; no curvature.png")
@@ -779,7 +785,9 @@ def _write_sr(out: Path, runs: list[RunDir], notes: list[str]) -> tuple[dict[str
         return {}, None
     rows, source = sr_by_horizon(runs)
     atomic_write_json(out / "sr_vs_horizon.json", {"source": source, "rows": rows})
-    path = plots.plot_sr_vs_horizon(rows, out / "sr_vs_horizon.png")
+    path = plots.plot_sr_vs_horizon(
+        rows, out / "sr_vs_horizon.png", source=str(out / "sr_vs_horizon.json")
+    )
     return {"sr_vs_horizon.json": str(out / "sr_vs_horizon.json"), path.name: str(path)}, source
 
 

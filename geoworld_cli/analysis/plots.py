@@ -25,13 +25,29 @@ def _figure(width: float, height: float):
     return fig
 
 
+def _title(ax_or_fig, what: str, source: str | None) -> None:
+    """Title = what the plot shows, and (second line, small) where its data is."""
+    text = what if not source else f"{what}\ndata: {source}"
+    if hasattr(ax_or_fig, "set_title"):
+        ax_or_fig.set_title(text, fontsize=9)
+    else:
+        ax_or_fig.suptitle(text, fontsize=9)
+
+
+def _legend_outside(ax) -> None:
+    """The legend right of the axes, so it never covers a line."""
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+
+
 def _save(fig, path: Path) -> Path:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     return path
 
 
-def plot_landscapes(panels: list[dict[str, Any]], path: Path, title: str) -> Path:
+def plot_landscapes(
+    panels: list[dict[str, Any]], path: Path, title: str, source: str | None = None
+) -> Path:
     """Surface (top row) and contour (bottom row), one column per panel, side by side.
 
     Each panel: ``title``, ``coords`` (G,) grid values (α and β share them), ``grid`` (G, G)
@@ -39,7 +55,7 @@ def plot_landscapes(panels: list[dict[str, Any]], path: Path, title: str) -> Pat
     """
     n = len(panels)
     fig = _figure(5.0 * n, 8.5)
-    fig.suptitle(title)
+    _title(fig, title, source)
     for k, panel in enumerate(panels):
         coords = np.asarray(panel["coords"], dtype=float)
         z = np.asarray(panel["grid"], dtype=float)
@@ -64,9 +80,14 @@ def plot_landscapes(panels: list[dict[str, Any]], path: Path, title: str) -> Pat
     return _save(fig, path)
 
 
-def plot_delta_histogram(entries: list[dict[str, Any]], path: Path) -> Path:
-    """Overlaid histograms of δ_rel over subsets; each entry: ``label``, ``values``, ``mean``."""
-    fig = _figure(6.5, 4.2)
+def plot_delta_histogram(
+    entries: list[dict[str, Any]], path: Path, source: str | None = None
+) -> Path:
+    """Overlaid histograms of δ_rel over subsets; each entry: ``label``, ``values``, ``mean``.
+    Counts are integers, so the count axis has integer ticks."""
+    from matplotlib.ticker import MaxNLocator
+
+    fig = _figure(8.0, 4.2)
     ax = fig.add_subplot(1, 1, 1)
     all_values = np.concatenate([np.asarray(e["values"], dtype=float) for e in entries])
     lo, hi = float(all_values.min()), float(all_values.max())
@@ -77,15 +98,16 @@ def plot_delta_histogram(entries: list[dict[str, Any]], path: Path) -> Path:
         ax.hist(e["values"], bins=bins, alpha=0.55, color=colour, label=e["label"])
         ax.axvline(e["mean"], color=colour, linestyle="--", linewidth=1.2)
     ax.set_xlabel("relative Gromov δ  (2δ / diam; 0 = tree-like)")
-    ax.set_ylabel("subsets")
-    ax.set_title("δ-hyperbolicity of latent states")
-    ax.legend(fontsize=8)
+    ax.set_ylabel("subsets (count)")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    _title(ax, "δ-hyperbolicity of latent states and features (dashed: means)", source)
+    _legend_outside(ax)
     return _save(fig, path)
 
 
-def plot_curvature(series: list[dict[str, Any]], path: Path) -> Path:
+def plot_curvature(series: list[dict[str, Any]], path: Path, source: str | None = None) -> Path:
     """c against the global step; each series: ``label`` and ``phases`` (curvature_series)."""
-    fig = _figure(6.5, 4.2)
+    fig = _figure(8.0, 4.2)
     ax = fig.add_subplot(1, 1, 1)
     styles = {"sft": "-", "grl": "--"}
     for k, s in enumerate(series):
@@ -103,21 +125,27 @@ def plot_curvature(series: list[dict[str, Any]], path: Path) -> Path:
                 ax.axvline(phase["step_offset"], color="grey", linewidth=0.6, linestyle=":")
     ax.set_xlabel("global step (SFT, then GRL)")
     ax.set_ylabel("curvature c")
-    ax.set_title("curvature during training")
-    ax.legend(fontsize=8)
+    _title(ax, "curvature c during training (SFT, then GRL)", source)
+    _legend_outside(ax)
     return _save(fig, path)
 
 
-def plot_sr_vs_horizon(rows: list[dict[str, Any]], path: Path) -> Path:
-    """SR (percent) against the horizon T; each row: ``label`` and ``sr`` {horizon: SR}."""
-    fig = _figure(6.5, 4.2)
+def plot_sr_vs_horizon(rows: list[dict[str, Any]], path: Path, source: str | None = None) -> Path:
+    """SR (percent) against the horizon T; each row: ``label`` and ``sr`` {horizon: SR}.
+
+    Series that coincide (e.g. several at 0) stay visible: each has its own marker and a small
+    horizontal offset, and the legend sits outside the axes.
+    """
+    fig = _figure(8.5, 4.2)
     ax = fig.add_subplot(1, 1, 1)
     horizons = sorted({int(h) for r in rows for h in r["sr"]})
     markers = "osD^vPX*"
+    width = 0.25  # total horizontal spread of the offsets, in horizon units
     for k, r in enumerate(rows):
         hs = sorted(int(h) for h in r["sr"])
+        shift = (k - (len(rows) - 1) / 2) * width / max(len(rows) - 1, 1)
         ax.plot(
-            hs,
+            [h + shift for h in hs],
             [r["sr"][str(h)] for h in hs],
             marker=markers[k % len(markers)],
             linestyle="-" if k < 10 else "--",
@@ -126,8 +154,9 @@ def plot_sr_vs_horizon(rows: list[dict[str, Any]], path: Path) -> Path:
             label=r["label"],
         )
     ax.set_xticks(horizons)
-    ax.set_xlabel("horizon T")
+    ax.set_xlabel("horizon T (points offset sideways so that equal values show)")
     ax.set_ylabel("SR (%)")
-    ax.set_title("success rate versus horizon")
-    ax.legend(fontsize=8)
+    ax.set_ylim(bottom=-2)
+    _title(ax, "success rate versus horizon", source)
+    _legend_outside(ax)
     return _save(fig, path)

@@ -67,6 +67,8 @@ def set_quiet(quiet: bool) -> None:
     console.quiet = quiet
     if quiet:
         os.environ[QUIET_ENV] = "1"
+    else:
+        os.environ.pop(QUIET_ENV, None)
 
 
 def is_quiet() -> bool:

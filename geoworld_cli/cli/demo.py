@@ -108,10 +108,15 @@ def demo(
     if as_json:
         print_json(result.to_dict())
         return
+    import json
+
+    from geoworld_cli.cli.tables import comparison_table, results_table
+
     console.rule(f"GeoWorld demo ({cfg.preset} preset) — {result.seconds:.0f} s")
-    # The Markdown table as text: it stays readable at any terminal width and pastes as is.
-    table = result.markdown.split("\n\n## ")[0]
-    console.print(table, soft_wrap=True, markup=False, highlight=False)
-    console.print(f"results: {result.results_json}")
+    report = json.loads(Path(result.results_json).read_text())
+    console.print(results_table(report))  # the same table as `geoworld evaluate`
+    if report.get("comparisons"):
+        console.print(comparison_table(report))
+    console.print(f"results: {result.results_json} (Markdown beside it)", soft_wrap=True)
     for name, path in sorted(result.plots.items()):
         console.print(f"plot {name}: {path}")

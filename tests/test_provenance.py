@@ -78,7 +78,8 @@ def test_keep_stale_code_root_option_sets_the_environment(tmp_path, package_copy
     execute_stage(run, "sft", Cfg(), {}, _write)
     (package_copy / "config.py").write_text("# another config module\n")
     provenance.clear_cache()
-    monkeypatch.delenv(provenance.KEEP_STALE_CODE_ENV, raising=False)
+    monkeypatch.setenv(provenance.KEEP_STALE_CODE_ENV, "0")  # restored (unset) at teardown
+    assert _states(run.root)["sft"]["state"] == "stale"
     res = runner.invoke(app, ["--keep-stale-code", "status", "--run", str(run.root), "--json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output)["stages"][0]["state"] == "up to date"

@@ -89,19 +89,17 @@ def _git(root: str) -> tuple[str | None, bool | None]:
 
 
 def _device_info(device: str | None) -> dict[str, Any]:
-    """The device a stage asked for, and its name when torch is loaded and it is CUDA."""
-    info: dict[str, Any] = {"device": device}
+    """The device a stage asked for and its name (the GPU's name needs torch loaded)."""
+    info: dict[str, Any] = {"device": device, "device_name": None}
     torch = sys.modules.get("torch")
-    if torch is None:
-        return info
     try:
-        if device in (None, "auto"):
+        if device in (None, "auto") and torch is not None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
             info["device"] = device
-        if str(device).startswith("cuda") and torch.cuda.is_available():
-            info["device_name"] = torch.cuda.get_device_name(torch.device(device))
-        else:
+        if device is None or str(device).startswith("cpu"):
             info["device_name"] = platform.processor() or platform.machine()
+        elif torch is not None and str(device).startswith("cuda") and torch.cuda.is_available():
+            info["device_name"] = torch.cuda.get_device_name(torch.device(device))
     except Exception as e:  # a broken driver must not stop the record
         info["device_name"] = f"unknown ({type(e).__name__})"
     return info

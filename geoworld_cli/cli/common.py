@@ -57,6 +57,24 @@ JsonOpt = Annotated[
 ]
 
 DEFAULT_RUN = Path("runs/default")
+QUIET_ENV = "GEOWORLD_QUIET"
+
+
+def set_quiet(quiet: bool) -> None:
+    """``geoworld --quiet``: silence tables, notes and progress bars (not errors, not --json)."""
+    import os
+
+    console.quiet = quiet
+    if quiet:
+        os.environ[QUIET_ENV] = "1"
+    else:
+        os.environ.pop(QUIET_ENV, None)
+
+
+def is_quiet() -> bool:
+    import os
+
+    return console.quiet or os.environ.get(QUIET_ENV) == "1"
 
 
 def handle_errors(fn: F) -> F:
@@ -98,16 +116,37 @@ def print_json(obj: Any) -> None:
 
 
 def open_run(run: Path, from_run: Path | None = None, create: bool = True):
-    """The RunDir for ``--run`` (created if needed) with ``--from`` as its source."""
+    """The RunDir for ``--run`` (created if needed) with ``--from`` as its source.
+
+    The first ``--from`` given to a run is recorded in its manifest (key ``source``) and used by
+    its later stages when they are given none; a source's own recorded source is followed too.
+    """
     from geoworld_cli.run import RunDir
 
-    source = RunDir(from_run, create=False) if from_run is not None else None
-    return RunDir(run, source=source, create=create)
+    if from_run is None and Path(run).is_dir():
+        from_run = RunDir(run, create=False).recorded_source()
+    source = _source_chain(from_run) if from_run is not None else None
+    rd = RunDir(run, source=source, create=create)
+    if source is not None and create:
+        rd.record_source(source)
+    return rd
+
+
+def _source_chain(path: Path, seen: frozenset = frozenset()):
+    """``RunDir(path)`` whose ``source`` is its recorded source, recursively (no cycles)."""
+    from geoworld_cli.run import RunDir
+
+    rd = RunDir(path, create=False)
+    key = str(rd.root.resolve())
+    parent = rd.recorded_source()
+    if parent is not None and str(parent.resolve()) not in seen | {key} and parent.is_dir():
+        rd.source = _source_chain(parent, seen | {key})
+    return rd
 
 
 def report_skip(outcome: Any, as_json: bool) -> None:
     """Say that a stage was up to date (human mode only)."""
-    if outcome.skipped and not as_json:
+    if outcome.skipped and not as_json and not is_quiet():
         err_console.print(
             f"[green]{outcome.key}[/] is up to date (same config and inputs); "
             "use --force to rerun it"

@@ -5,7 +5,7 @@ A file's fingerprint is its size and a SHA-256 of its content — the whole cont
 last :data:`SAMPLE_BYTES` — so a copied or moved run (``cp -r``, which changes modification
 times) keeps its fingerprints. Hashes are cached per process by (path, size, mtime), so a file
 is read at most once per command. A folder's fingerprint hashes its files' relative paths and
-fingerprints; hidden files (temp files, locks) and ``*.log`` files (console logs written after
+fingerprints; hidden files (temp files, locks) and ``*.log`` files (console logs, written after
 the stage's outputs) are left out.
 """
 

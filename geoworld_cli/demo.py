@@ -3,15 +3,23 @@
 Layout under the demo folder ``DIR``::
 
     DIR/data/        the procedural dataset (``geoworld synth``, CrossTask layout)
-    DIR/base/        extract, the model-free baselines (random, retrieval, oracle), evaluate and
-                     landscape outputs
-    DIR/hyperbolic/  GeoWorld: sft + grl + CEM plans, reading the extract of base (``--from``)
-    DIR/euclidean/   the V-JEPA 2 baseline: the same with the Euclidean geometry (L1 energy)
-    DIR/demo/        summary.json (what the demo did, the results table, the plot paths)
+    DIR/base/              extract, the model-free baselines (random, retrieval, oracle),
+                           evaluate (``eval/`` test, ``eval-val/`` validation) and landscape
+    DIR/hyperbolic-s<k>/   GeoWorld, training seed k: sft + grl + CEM plans, reading the
+                           extract of base (``--from``)
+    DIR/euclidean-s<k>/    the V-JEPA 2 baseline: the same with the Euclidean geometry
+    DIR/demo/              summary.json (what the demo did, the tables, the prior selection,
+                           the plot paths)
+
+Clean protocol: the one tuned choice, the step-prior weight, is chosen on validation episodes
+(the training videos sft/grl held out, ``plan --split val``) with the first seed's models of
+both geometries; the test episodes are planned once per model, after it. Runs that differ only
+by seed are aggregated by ``evaluate`` (mean ± std, paired bootstrap hyperbolic − Euclidean).
 
 Every sub-stage is an ordinary stage with its own manifest record, so a rerun (after a kill,
 or with a changed option) redoes only what is not up to date. Presets fix the budgets: ``test``
-(under 2 minutes on 2 CPU cores) and ``demo`` (under 10 minutes).
+(about 2 minutes on 2 CPU cores), ``demo`` (about 10 minutes) and ``benchmark`` (the full
+numbers: 3 seeds at the larger budget, under an hour).
 """
 
 from __future__ import annotations
@@ -27,10 +35,9 @@ from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execu
 
 GEOMETRIES = ("hyperbolic", "euclidean")
 BASELINES = ("random", "retrieval", "oracle")
-#: Weight of the step-transition prior, relative to each episode's start-goal energy. Chosen
-#: on the demo world at T=3 (0.05 / 0.1 / 0.3 gave 25.9 / 25.7 / 18.5 % SR hyperbolic and
-#: 20.3 / 24.6 / 18.5 % Euclidean): the value that treats both geometries alike.
-PRIOR_WEIGHT = 0.1
+#: Candidate weights of the step-transition prior (relative to each episode's start-goal
+#: energy), chosen on validation episodes by the mean SR of both geometries at the first T.
+PRIOR_GRID = (0.03, 0.1, 0.3)
 
 
 @dataclass
@@ -42,14 +49,17 @@ class DemoConfig:
     installed, else pixels). Measured on the demo world, pixels features give the retrieval
     baseline 27.5 % SR at T=3 against 16.4 % with EfficientNet-Lite0 (ImageNet features miss
     the small scene changes) and extract 35x faster, so pixels is the demo's default.
-    horizons: plan lengths T. seed: seed of every stage. The remaining fields override the
-    preset (None keeps it).
+    horizons: plan lengths T. seed: seed of every stage (training seeds are seed, seed+1, ...).
+    seeds: number of training seeds per geometry. objective: the sft/grl objective preset
+    (``training/objectives.py``). The remaining fields override the preset (None keeps it).
     """
 
-    preset: Literal["test", "demo"] = "demo"
+    preset: Literal["test", "demo", "benchmark"] = "demo"
     encoder: str | None = None
     horizons: list[int] | None = None
     seed: int = 0
+    seeds: int | None = None
+    objective: Literal["paper", "anticollapse"] = "anticollapse"
     sft_steps: int | None = None
     grl_steps: int | None = None
     samples: int | None = None
@@ -60,6 +70,7 @@ class DemoConfig:
     def validate(self) -> None:
         for h in self.horizons or []:
             check(1 <= h <= 8, "horizons", self.horizons, "plan lengths in 1..8")
+        check(self.seeds is None or 1 <= self.seeds <= 10, "seeds", self.seeds, "1..10 seeds")
         for key in ("sft_steps", "grl_steps", "samples", "elites", "iterations"):
             v = getattr(self, key)
             check(v is None or v >= 1, key, v, "a positive integer")
@@ -84,10 +95,11 @@ class Budget:
     grid: int
     delta_size: int
     synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
+    seeds: int = 1
 
 
 PRESETS: dict[str, Budget] = {
-    "test": Budget("test", "pixels", (3, 4), "tiny", 150, 60, 32, 128, 16, 4, 15, 120),
+    "test": Budget("test", "pixels", (3, 4), "tiny", 150, 60, 32, 128, 16, 4, 15, 120, seeds=2),
     # 100 videos per task: the model's test accuracy is data-bound (58 % → 89 % one-step action
     # accuracy after GRL going from 30 to 100 videos per task); a smaller test fraction keeps
     # the number of test episodes (and so the CEM time) about the same.
@@ -106,6 +118,22 @@ PRESETS: dict[str, Budget] = {
         400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
     ),
+    "benchmark": Budget(
+        "demo",
+        "pixels",
+        (3, 4, 5, 6),
+        "tiny",
+        800,
+        500,
+        64,
+        200,
+        25,
+        5,
+        31,
+        400,
+        synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
+        seeds=3,
+    ),
 }
 
 
@@ -117,6 +145,8 @@ class DemoResult:
     stages: list[dict[str, Any]] = field(default_factory=list)  # key, run, skipped, seconds
     markdown: str = ""
     results_json: Path | None = None
+    val_results_json: Path | None = None
+    prior_selection: dict[str, Any] = field(default_factory=dict)
     plots: dict[str, str] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -127,6 +157,8 @@ class DemoResult:
             "stages": self.stages,
             "results_markdown": self.markdown,
             "results_json": str(self.results_json) if self.results_json else None,
+            "val_results_json": str(self.val_results_json) if self.val_results_json else None,
+            "prior_selection": self.prior_selection,
             "plots": self.plots,
         }
 
@@ -188,7 +220,33 @@ def run_demo(
     demo_run = RunDir(root)
     data_dir = root / "data"
     base = RunDir(root / "base")
-    model_runs = {g: RunDir(root / g, source=base) for g in GEOMETRIES}
+    seeds = [cfg.seed + k for k in range(cfg.seeds or budget.seeds)]
+    model_runs = {
+        (g, seed): RunDir(root / f"{g}-s{seed}", source=base) for seed in seeds for g in GEOMETRIES
+    }
+
+    def plan(run: RunDir, name: str, values: dict[str, Any]) -> Any:
+        plan_cfg = build_config(PlanConfig, values, source="demo")
+        return step(
+            name,
+            run.root,
+            lambda: run_plan(run, plan_cfg, force=force),
+            skipped_of=lambda r: all(s.skipped for s in r.sets),
+        )
+
+    def cem(seed: int, checkpoint: str, split: str, prior_weight: float, hs: list[int], tag=""):
+        return {
+            "tag": tag,
+            "method": "cem",
+            "checkpoint": checkpoint,
+            "horizons": hs,
+            "samples": samples,
+            "elites": elites,
+            "iterations": iterations,
+            "seed": seed,
+            "split": split,
+            "prior_weight": prior_weight,
+        }
 
     def body(ctx):
         synth_cfg = make_config(
@@ -212,27 +270,15 @@ def run_demo(
             extract_values.update(obs="image", frames=1)
         extract_cfg = build_config(ExtractConfig, extract_values, source="demo")
         step("extract", base.root, lambda: run_extract(base, extract_cfg, force=force))
-        for method in BASELINES:
-            plan_cfg = build_config(
-                PlanConfig,
-                {
-                    "method": method,
-                    "checkpoint": "none",
-                    "horizons": horizons,
-                    "seed": cfg.seed,
-                    # The unrestricted oracle search grows as A^T over world states (100 s at
-                    # T = 5..6 on the demo world); within the task's steps it takes seconds.
-                    "restrict_to_task": method == "oracle",
-                },
-                source="demo",
-            )
-            step(
-                f"plan {method}",
-                base.root,
-                lambda c=plan_cfg: run_plan(base, c, force=force),
-                skipped_of=lambda r: all(s.skipped for s in r.sets),
-            )
-        for geometry, run in model_runs.items():
+        for split in ("val", "test"):
+            for method in BASELINES:
+                values = {"method": method, "checkpoint": "none", "horizons": horizons}
+                # The unrestricted oracle search grows as A^T over world states (100 s at
+                # T = 5..6 on the demo world); within the task's steps it takes seconds.
+                values.update(seed=cfg.seed, split=split, restrict_to_task=method == "oracle")
+                plan(base, f"plan {method} {split}", values)
+        for (geometry, seed), run in model_runs.items():
+            common = {"seed": seed, "device": "cpu", "objective": cfg.objective}
             sft_cfg = build_config(
                 SFTConfig,
                 {
@@ -240,13 +286,12 @@ def run_demo(
                     "preset": model_preset,
                     "max_steps": cfg.sft_steps or budget.sft_steps,
                     "batch_size": budget.batch_size,
-                    "seed": cfg.seed,
-                    "device": "cpu",
+                    **common,
                 },
                 source="demo",
             )
             step(
-                f"sft {geometry}",
+                f"sft {geometry} s{seed}",
                 run.root,
                 lambda r=run, c=sft_cfg: run_sft(r, c, force=force, progress=progress),
             )
@@ -256,43 +301,43 @@ def run_demo(
                     "max_steps": cfg.grl_steps or budget.grl_steps,
                     "batch_size": budget.batch_size,
                     "horizon": max(horizons),
-                    "seed": cfg.seed,
-                    "device": "cpu",
+                    **common,
                 },
                 source="demo",
             )
             step(
-                f"grl {geometry}",
+                f"grl {geometry} s{seed}",
                 run.root,
                 lambda r=run, c=grl_cfg: run_grl(r, c, force=force, progress=progress),
             )
-            # Pure energy planning (the paper's method) for both checkpoints, and the GRL model
-            # with the training step-transition prior as a tie-break between step orders that
-            # reach the same goal (see PRIOR_WEIGHT).
-            variants = (("sft", 0.0), ("grl", 0.0), ("grl", PRIOR_WEIGHT))
-            for checkpoint, prior_weight in variants:
-                plan_cfg = build_config(
-                    PlanConfig,
-                    {
-                        "method": "cem",
-                        "checkpoint": checkpoint,
-                        "horizons": horizons,
-                        "samples": samples,
-                        "elites": elites,
-                        "iterations": iterations,
-                        "seed": cfg.seed,
-                        "prior_weight": prior_weight,
-                    },
-                    source="demo",
-                )
-                name = f"plan cem {geometry} {checkpoint}" + (" +prior" if prior_weight else "")
-                step(
-                    name,
-                    run.root,
-                    lambda r=run, c=plan_cfg: run_plan(r, c, force=force),
-                    skipped_of=lambda res: all(s.skipped for s in res.sets),
-                )
+            # Pure energy planning (the paper's method), both checkpoints, on val and test.
+            for split in ("val", "test"):
+                for checkpoint in ("sft", "grl"):
+                    values = cem(seed, checkpoint, split, 0.0, horizons)
+                    plan(run, f"plan cem {geometry} s{seed} {checkpoint} {split}", values)
+        # The step prior's weight: chosen on val with the first seed's GRL models at the first
+        # horizon, then every model plans the test episodes with it.
+        selection = {"split": "val", "horizon": horizons[0], "seed": seeds[0], "sr": {}}
+        for weight in PRIOR_GRID:
+            srs = []
+            for geometry in GEOMETRIES:
+                run = model_runs[(geometry, seeds[0])]
+                tag = "w" + str(weight).replace(".", "_")
+                values = cem(seeds[0], "grl", "val", weight, horizons[:1], tag)
+                res = plan(run, f"plan cem {geometry} s{seeds[0]} grl val prior {weight}", values)
+                srs.append(float(res.sets[0].summary["metrics"]["sr"]))
+            selection["sr"][str(weight)] = {"mean": sum(srs) / len(srs), "per_geometry": srs}
+        chosen = max(PRIOR_GRID, key=lambda w: (selection["sr"][str(w)]["mean"], -w))
+        selection["chosen"] = chosen
+        for (geometry, seed), run in model_runs.items():
+            values = cem(seed, "grl", "test", chosen, horizons)
+            plan(run, f"plan cem {geometry} s{seed} grl test prior {chosen}", values)
         runs = [base, *model_runs.values()]
+        ev_val = step(
+            "evaluate val",
+            base.root,
+            lambda: run_evaluate(runs, EvaluateConfig(split="val"), force=force),
+        )
         ev = step("evaluate", base.root, lambda: run_evaluate(runs, EvaluateConfig(), force=force))
         land_cfg = build_config(
             LandscapeConfig,
@@ -304,9 +349,12 @@ def run_demo(
             },
             source="demo",
         )
-        land = step("landscape", base.root, lambda: run_landscape(runs, land_cfg, force=force))
+        first = [base, *(model_runs[(g, seeds[0])] for g in GEOMETRIES)]
+        land = step("landscape", base.root, lambda: run_landscape(first, land_cfg, force=force))
         result.markdown = ev.markdown
         result.results_json = ev.json_path
+        result.val_results_json = ev_val.json_path
+        result.prior_selection = selection
         result.plots = {k: v for k, v in land.files.items() if str(v).endswith(".png")}
         result.seconds = time.time() - started
         atomic_write_json(ctx.out / "summary.json", result.to_dict())

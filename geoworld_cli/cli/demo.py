@@ -29,15 +29,16 @@ def demo(
         typer.Option(
             "--run",
             envvar="GEOWORLD_RUN",
-            help="Demo folder: holds data/, base/, hyperbolic/, euclidean/ and demo/.",
+            help="Demo folder: holds data/, base/, hyperbolic-s<seed>/, euclidean-s<seed>/ "
+            "and demo/.",
         ),
     ] = Path("runs/demo"),
     preset: Annotated[
         str,
         typer.Option(
             "--preset",
-            help="Budget of every stage: 'test' (under 2 min on 2 CPU cores) or 'demo' "
-            "(under 10 min).",
+            help="Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about "
+            "10 min) or 'benchmark' (3 seeds, under an hour).",
         ),
     ] = "demo",
     encoder: Annotated[
@@ -52,7 +53,18 @@ def demo(
         list[int] | None,
         typer.Option("--horizon", help="Plan length T; repeat for several (default: preset's)."),
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Seed of every stage.")] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", help="Seed of every stage (training seeds: seed, seed+1, ...)."),
+    ] = None,
+    seeds: Annotated[
+        int | None,
+        typer.Option("--seeds", help="Training seeds per geometry (default: preset's)."),
+    ] = None,
+    objective: Annotated[
+        str | None,
+        typer.Option("--objective", help="sft/grl objective: paper or anticollapse."),
+    ] = None,
     sft_steps: Annotated[
         int | None, typer.Option("--sft-steps", help="SFT steps (default: preset's).")
     ] = None,
@@ -86,6 +98,8 @@ def demo(
         "encoder": encoder,
         "horizons": horizon or None,
         "seed": seed,
+        "seeds": seeds,
+        "objective": objective,
         "sft_steps": sft_steps,
         "grl_steps": grl_steps,
         "samples": samples,

@@ -326,10 +326,12 @@ def build_rows(runs: list[RunDir], split: str = "test") -> list[Row]:
             if ps.uses_model and ps.geometry is None:
                 ps.geometry = run_geometry(run, ps)
             parts = (ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior, ps.objective)
+            tag = str(ps.identity.get("tag") or "")
+            label = row_label(*parts[:5], objective=ps.objective)
             row = rows.setdefault(
-                (run_index, *parts),
+                (run_index, *parts, tag),
                 Row(
-                    row_label(*parts[:5], objective=ps.objective),
+                    label + (f" {{{tag}}}" if tag else ""),
                     run,
                     *parts[:5],
                     objective=ps.objective,

@@ -53,6 +53,7 @@ def plan_identity(run: RunDir, cfg: Any) -> dict[str, Any]:
         "prior_weight": cfg.prior_weight if cfg.uses_prior else 0.0,
         "restrict_to_task": bool(cfg.restrict_to_task),
         "plan_seed": cfg.seed,
+        "tag": getattr(cfg, "tag", ""),
     }
     if cfg.checkpoint in ("sft", "grl"):
         out.update(training_identity(run, cfg.checkpoint))

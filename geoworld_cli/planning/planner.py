@@ -81,7 +81,9 @@ class PlanConfig:
     exhaustive_limit: largest V^T searched exhaustively. oracle_max_states: largest BFS layer.
     goal_projection: "target" (EMA) or "online". precision: "float32", or "bfloat16" autocast
     for CEM's search rollouts (energies written are float32). episode_block: episodes planned
-    per call. prior_weight: weight of the train-split step-transition prior in the CEM score
+    per call. tag: a suffix of the stage names, so that variants of one method (e.g. several
+    prior weights) are separate stages (and rows of ``evaluate``). prior_weight: weight of the
+    train-split step-transition prior in the CEM score
     (0 = off, the energy alone); prior_smoothing: its Laplace pseudo-count; prior_start: its
     start distribution, "window" (step marginal) or "video" (first steps), see ``prior.py``.
     """
@@ -112,6 +114,7 @@ class PlanConfig:
     prior_weight: float = 0.0
     prior_smoothing: float = 1.0
     prior_start: Literal["window", "video"] = "window"
+    tag: str = ""
 
     def __post_init__(self) -> None:
         if self.checkpoint is None:
@@ -157,6 +160,12 @@ class PlanConfig:
         check(self.oracle_max_states >= 1, "oracle_max_states", self.oracle_max_states, ">= 1")
         check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
         check(bool(self.split), "split", self.split, "a split label such as 'test'")
+        check(
+            all(ch.isascii() and (ch.isalnum() or ch == "_") for ch in self.tag),
+            "tag",
+            self.tag,
+            "letters, digits and '_' (it becomes part of the stage name)",
+        )
         check(
             0 < self.val_fraction < 1,
             "val_fraction",
@@ -204,10 +213,12 @@ class PlanConfig:
         )
 
     def stage_name(self, horizon: int) -> str:
-        """``<label>-<checkpoint>-T<h>``, with ``-<split>`` appended for splits other than
-        test, so validation and test plans of one run are separate stages."""
-        name = f"{self.label}-{self.checkpoint}-T{horizon}"
-        return name if self.split == "test" else f"{name}-{self.split}"
+        """``<label>-<checkpoint>-T<h>``, then ``-<split>`` for splits other than test (so
+        validation and test plans of one run are separate stages) and ``-<tag>`` if given."""
+        parts = [self.label, str(self.checkpoint), f"T{horizon}"]
+        parts += [self.split] if self.split != "test" else []
+        parts += [self.tag] if self.tag else []
+        return "-".join(parts)
 
     def stage_key(self, horizon: int) -> str:
         return f"plan.{self.stage_name(horizon)}"

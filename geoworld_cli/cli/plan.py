@@ -100,6 +100,14 @@ def plan(
         int | None,
         typer.Option("--val-seed", help="With --split val: the training stages' value (0)."),
     ] = None,
+    tag: Annotated[
+        str | None,
+        typer.Option(
+            "--tag",
+            help="Suffix of the stage names (letters, digits, _), so that variants of one "
+            "method, e.g. several --prior-weight values, are kept side by side.",
+        ),
+    ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of CEM and random (0).")] = None,
     max_batch: Annotated[
         int | None,
@@ -219,6 +227,7 @@ def plan(
                     split=split,
                     val_fraction=val_fraction,
                     val_seed=val_seed,
+                    tag=tag,
                     seed=seed,
                     max_batch=max_batch,
                     convention=convention,

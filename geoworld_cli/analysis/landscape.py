@@ -172,10 +172,13 @@ def one_step_landscape(
 
 
 def _model_dtype(model) -> torch.dtype:
+    """The dtype the model computes in: its weight matrices' (the curvature's 0-d log c is
+    float64 whatever the model's dtype)."""
     params = getattr(model, "parameters", None)
     if params is not None:
         for p in params():
-            return p.dtype
+            if p.ndim > 0:
+                return p.dtype
     return torch.float32
 
 

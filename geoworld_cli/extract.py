@@ -102,6 +102,11 @@ class ExtractConfig:
     part_videos: int = 16
     backend: Literal["auto", "decord", "pyav"] = "auto"
     shard: str | None = None
+    # encoder = "precomputed" (geoworld_cli/features_import): per-second features from files
+    features_dir: Path | None = None
+    features_format: Literal["auto", "crosstask", "s3d", "generic"] = "auto"
+    feature_window: int = 3
+    feature_pooling: Literal["concat", "mean"] = "concat"
 
     def validate(self) -> None:
         from geoworld_cli.encoders.registry import check_name
@@ -125,6 +130,10 @@ class ExtractConfig:
         check(self.pixels_size >= 1, "pixels_size", self.pixels_size, "an integer >= 1")
         if self.shard is not None:
             parse_shard(self.shard)
+        if self.encoder == "precomputed":
+            from geoworld_cli.features_import.config import validate_precomputed
+
+            validate_precomputed(self)
         if self.encoder == "vjepa2" and not self.encoder_path:
             from geoworld_cli.encoders.vjepa2 import MISSING_WEIGHTS_HELP
 
@@ -141,6 +150,8 @@ class ExtractConfig:
                 "device": self.device,
                 "dtype": self.dtype,
             }
+        if self.encoder == "precomputed":
+            return {}
         return {"device": self.device, "dtype": self.dtype}
 
 
@@ -226,6 +237,10 @@ class Work:
     parts: list[list[Video]]
     work_id: str
     notices: list[str]
+    #: encoder "precomputed": the feature source, the per-second dimension, the store's encoder
+    features: Any = None
+    feature_dim: int = 0
+    encoder_info: Any = None
 
     @property
     def num_clips(self) -> int:
@@ -261,18 +276,31 @@ def plan_work(cfg: ExtractConfig) -> Work:
     ds, split = resolve_dataset(cfg, notices)
     videos = list(ds.videos.values())
     parts = [videos[i : i + cfg.part_videos] for i in range(0, len(videos), cfg.part_videos)]
+    if cfg.encoder == "precomputed":
+        from geoworld_cli.features_import.config import precomputed_work
+
+        source, dim, info = precomputed_work(cfg, ds)
+        wid = work_id(cfg, ds, split, source.files)
+        return Work(cfg, ds, split, videos, parts, wid, notices, source, dim, info)
     return Work(cfg, ds, split, videos, parts, work_id(cfg, ds, split), notices)
 
 
-def work_id(cfg: ExtractConfig, ds: ProcedureDataset, split: str) -> str:
-    """Hash of everything a part's content depends on (config minus shard, videos, files)."""
+def work_id(
+    cfg: ExtractConfig,
+    ds: ProcedureDataset,
+    split: str,
+    feature_files: dict[str, Path] | None = None,
+) -> str:
+    """Hash of everything a part's content depends on (config minus shard, videos, files;
+    ``feature_files``: the per-video feature file in place of the video file)."""
     h = hashlib.sha256()
     h.update(config_hash(dataclasses.replace(cfg, shard=None)).encode())
     h.update(split.encode())
     for v in ds.videos.values():
         segs = [(s.step, s.action, s.start, s.end) for s in v.segments]
-        fp = path_fingerprint(v.path) if v.path is not None else "-"
-        h.update(json.dumps([v.video_id, v.task_id, v.split, str(v.path), fp, segs]).encode())
+        path = v.path if feature_files is None else feature_files.get(v.video_id)
+        fp = path_fingerprint(path) if path is not None else "-"
+        h.update(json.dumps([v.video_id, v.task_id, v.split, str(path), fp, segs]).encode())
     return h.hexdigest()[:16]
 
 
@@ -282,6 +310,8 @@ def inputs_of(cfg: ExtractConfig) -> dict[str, Path]:
         inputs[f"split_file_{i}"] = Path(p)
     if cfg.encoder == "vjepa2" and cfg.encoder_path and Path(cfg.encoder_path).exists():
         inputs["encoder_path"] = Path(cfg.encoder_path)
+    if cfg.encoder == "precomputed" and cfg.features_dir is not None:
+        inputs["features_dir"] = Path(cfg.features_dir)
     return inputs
 
 
@@ -563,13 +593,21 @@ def _write_tables(out: Path, w: Work, records, metas) -> int:
             "split": w.split,
             "encoder": enc,
             "dim": enc.get("dim", 0),
-            "observation": {"mode": cfg.obs, "frames": cfg.frames, "window": cfg.window},
+            "observation": _observation_meta(cfg),
             "parts": [fs.part_name(k) for k in range(len(w.parts))],
             "rows": sum(m["rows"] for m in metas if m),
             "config": to_jsonable(dataclasses.replace(cfg, shard=None)),
         },
     )
     return written + (out / fs.INFO_FILE).stat().st_size
+
+
+def _observation_meta(cfg: ExtractConfig) -> dict[str, Any]:
+    if cfg.encoder == "precomputed":
+        from geoworld_cli.features_import.importer import observation_meta
+
+        return observation_meta(int(cfg.feature_window), cfg.feature_pooling)
+    return {"mode": cfg.obs, "frames": cfg.frames, "window": cfg.window}
 
 
 # ---------------------------------------------------------------------------- computing
@@ -590,18 +628,24 @@ def _compute_missing(
         progress.advance(done_videos, done_clips)
     if not todo:
         return 0, 0
-    from geoworld_cli.data.video import ObservationSpec
-    from geoworld_cli.encoders.registry import get_encoder
-
     cfg = w.cfg
-    encoder = get_encoder(cfg.encoder, **cfg.encoder_options())
-    spec = ObservationSpec(cfg.obs, int(cfg.frames), float(cfg.window))
+    if cfg.encoder == "precomputed":
+        from geoworld_cli.features_import.importer import import_parts
+
+        info_of, observation = (lambda: w.encoder_info), _observation_meta(cfg)
+        produced = import_parts(w, todo, progress)
+    else:
+        from geoworld_cli.data.video import ObservationSpec
+        from geoworld_cli.encoders.registry import get_encoder
+
+        encoder = get_encoder(cfg.encoder, **cfg.encoder_options())
+        spec = ObservationSpec(cfg.obs, int(cfg.frames), float(cfg.window))
+        info_of, observation = encoder.info, dataclasses.asdict(spec)
+        produced = _encode_parts(w, todo, encoder, spec, progress)
     kill_after = int(os.environ.get(KILL_ENV, "0") or 0)
     written = 0
-    for n_done, (k, rows, feats, records) in enumerate(
-        _encode_parts(w, todo, encoder, spec, progress), start=1
-    ):
-        info = encoder.info()
+    for n_done, (k, rows, feats, records) in enumerate(produced, start=1):
+        info = info_of()
         meta = {
             "format": fs.FORMAT,
             "work_id": w.work_id,
@@ -609,7 +653,7 @@ def _compute_missing(
             "num_parts": len(w.parts),
             "rows": len(feats),
             "encoder": info.to_dict(),
-            "observation": dataclasses.asdict(spec),
+            "observation": observation,
             "videos": records,
         }
         written += fs.write_part(folder / fs.part_name(k), rows, feats, info.dim, meta)

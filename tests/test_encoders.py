@@ -24,7 +24,9 @@ def random_clips(b, t, h, w, seed=0) -> torch.Tensor:
 
 # --------------------------------------------------------------------------------- registry
 def test_registry_names_and_errors():
-    assert set(encoder_names()) == {"pixels", "efficientnet-lite0", "vjepa2"}
+    assert set(encoder_names()) == {"pixels", "efficientnet-lite0", "vjepa2", "precomputed"}
+    with pytest.raises(ConfigError, match="reads feature files"):
+        get_encoder("precomputed")
     with pytest.raises(ConfigError, match="unknown encoder 'nope'.*pixels"):
         get_encoder("nope")
     with pytest.raises(ConfigError, match="does not take option.*path.*accepts: dim"):

@@ -49,7 +49,8 @@ def extract(
         typer.Option(
             "--encoder",
             help="Frozen encoder: pixels (weight-free baseline), efficientnet-lite0 (ImageNet, "
-            "offline; extra 'efficientnet') or vjepa2 (needs --encoder-path). Default: vjepa2 "
+            "offline; extra 'efficientnet'), vjepa2 (needs --encoder-path), or precomputed "
+            "(no video: import per-second features from --features-dir). Default: vjepa2 "
             "for crosstask/coin, pixels for synthetic.",
         ),
     ] = None,
@@ -156,13 +157,50 @@ def extract(
             "the last shard to finish merges. 'auto' reads torchrun's RANK/WORLD_SIZE.",
         ),
     ] = None,
+    features_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--features-dir",
+            help="--encoder precomputed: folder of per-video feature files (<video_id>.npy, "
+            "<task>_<video_id>.npy, ...; searched recursively), e.g. the unpacked "
+            "crosstask_features.zip, CrossTask_s3d.zip or COIN_s3d.zip; or one Parquet table "
+            "(video_id, second, feature).",
+        ),
+    ] = None,
+    features_format: Annotated[
+        str | None,
+        typer.Option(
+            "--features-format",
+            help="What the feature files are: crosstask (release .npy, seconds x 3200), s3d "
+            "(PDPP's pickled dicts / .npz with 'frames_features', seconds x 512), generic "
+            "(.npy/.npz/.safetensors/Parquet of seconds x D) or auto (by content; default).",
+        ),
+    ] = None,
+    feature_window: Annotated[
+        int | None,
+        typer.Option(
+            "--feature-window",
+            help="--encoder precomputed: seconds per observation, PDPP's M (default 3): a "
+            "step's start reads seconds [s, s+M), the goal [e-2, e-2+M).",
+        ),
+    ] = None,
+    feature_pooling: Annotated[
+        str | None,
+        typer.Option(
+            "--feature-pooling",
+            help="--encoder precomputed: concat (M x D, PDPP's observation; default) or mean "
+            "(the D-d average of the M seconds).",
+        ),
+    ] = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Decode a pre and a post observation for every annotated step, encode them with a frozen
     encoder and write features/part-*.parquet, videos, failures and the dataset table into
-    RUN/extract. Resumes after a kill; --shard I/N splits the work over processes."""
+    RUN/extract. Resumes after a kill; --shard I/N splits the work over processes. With
+    --encoder precomputed the observations come from per-second feature files instead (PDPP's
+    windows; CrossTask release, PDPP's S3D or generic files)."""
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.extract import ExtractConfig, run_extract
 
@@ -188,6 +226,10 @@ def extract(
         "backend": backend,
         "end_tolerance": end_tolerance,
         "shard": shard,
+        "features_dir": features_dir,
+        "features_format": features_format,
+        "feature_window": feature_window,
+        "feature_pooling": feature_pooling,
     }
     cfg = build_config(
         ExtractConfig,

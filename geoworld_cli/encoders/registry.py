@@ -5,6 +5,10 @@
 | ``pixels`` | none (seeded random projection) | ``dim`` (256) | test and CPU default |
 | ``efficientnet-lite0`` | ImageNet, inside an optional wheel | 1280 | frame-wise, offline |
 | ``vjepa2`` | ``path`` (local folder or hub id) | hidden size | default for real datasets |
+| ``precomputed`` | none: reads feature files | M·D (or D) | ``geoworld_cli/features_import`` |
+
+``precomputed`` is not a frame encoder (there is no class to build): the extract stage reads the
+per-second features of ``--features-dir`` instead of decoding video.
 
 Options not accepted by an encoder are a ConfigError naming the accepted ones; ``None`` values
 are dropped, so callers can pass every CLI option unconditionally.
@@ -27,14 +31,20 @@ ENCODERS: dict[str, tuple[str, str]] = {
 }
 
 
+#: ``--encoder`` names that import features instead of encoding frames
+IMPORTERS = ("precomputed",)
+
+
 def encoder_class(name: str) -> type[Encoder]:
     check_name(name)
+    if name in IMPORTERS:
+        raise ConfigError(f"encoder {name!r} reads feature files; it does not encode frames")
     module, cls = ENCODERS[name]
     return getattr(importlib.import_module(module), cls)
 
 
 def encoder_names() -> list[str]:
-    return list(ENCODERS)
+    return [*ENCODERS, *IMPORTERS]
 
 
 def encoder_options(name: str) -> list[str]:
@@ -44,7 +54,7 @@ def encoder_options(name: str) -> list[str]:
 
 
 def check_name(name: str) -> None:
-    if name not in ENCODERS:
+    if name not in ENCODERS and name not in IMPORTERS:
         raise ConfigError(
             f"unknown encoder {name!r}; available encoders: {', '.join(encoder_names())}"
         )

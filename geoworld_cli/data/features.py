@@ -162,8 +162,11 @@ def write_part(
         else:
             columns.append(pa.array(rows[field.name], type=field.type))
     table = pa.Table.from_arrays(columns, schema=schema)
+    # no dictionary or statistics for the feature floats: on (near-)unique floats a dictionary
+    # only costs time (4x the write time of a part, measured) and makes the file larger
+    small = [f.name for f in schema if f.name != "feature"]
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="zstd", use_dictionary=small, write_statistics=small)
     return path.stat().st_size
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,6 @@ import numpy as np
 from geoworld_cli.data import features as fs
 from geoworld_cli.data.splits import is_coin_layout
 from geoworld_cli.data.types import ProcedureDataset, Video
-from geoworld_cli.encoders.base import EncoderInfo
 from geoworld_cli.errors import DataError
 from geoworld_cli.features_import.observations import pdpp_drop_reason, plan_video, pool
 from geoworld_cli.features_import.readers import FORMAT_DIM, FeatureFileError, VideoFeatures
@@ -41,6 +41,20 @@ VERSION = "1"
 #: Files read ahead of the part being assembled (reading is I/O and unpickling; numpy and
 #: file reads release the GIL).
 READ_THREADS = 4
+
+
+@dataclass(frozen=True)
+class ImportInfo:
+    """The store's ``encoder`` record for imported features: the fields of
+    ``encoders.base.EncoderInfo`` (that module imports torch, which an import does not need)."""
+
+    name: str
+    version: str
+    dim: int
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "version": self.version, "dim": self.dim, "config": self.config}
 
 
 def open_features(features_dir: Path, fmt: str, ds: ProcedureDataset):
@@ -89,10 +103,10 @@ def reference_dim(ds: ProcedureDataset, source, fmt: str) -> tuple[int, str]:
     )
 
 
-def encoder_info(window: int, pooling: str, fmt: str, dim: int, kind: str) -> EncoderInfo:
+def encoder_info(window: int, pooling: str, fmt: str, dim: int, kind: str) -> ImportInfo:
     """What identifies imported features (the store's ``encoder`` record)."""
     out_dim = dim * window if pooling == "concat" else dim
-    return EncoderInfo(
+    return ImportInfo(
         PRECOMPUTED,
         VERSION,
         out_dim,

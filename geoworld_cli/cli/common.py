@@ -15,6 +15,8 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
+from rich.text import Text
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -73,20 +75,28 @@ def handle_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except GeoWorldError as e:
-            err_console.print(
-                f"[bold red]error:[/] {e}", markup=True, highlight=False, soft_wrap=True
-            )
+            print_error(str(e))
             raise typer.Exit(e.exit_code) from None
         except StageFailed as e:
-            err_console.print(
-                f"[bold red]error:[/] {e}", markup=True, highlight=False, soft_wrap=True
-            )
+            print_error(str(e))
             raise typer.Exit(StageFailed.exit_code) from None
         except KeyboardInterrupt:
             err_console.print("[yellow]interrupted[/]; rerun the same command to resume")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def print_error(message: str) -> None:
+    """``error: <message>`` on stderr, the message printed literally (brackets stay as typed)."""
+    err_console.print(
+        Text.assemble(("error:", "bold red"), " ", message), highlight=False, soft_wrap=True
+    )
+
+
+def lit(value: Any) -> str:
+    """``value`` as text safe to put inside a rich markup string (``[x]`` stays ``[x]``)."""
+    return escape(str(value))
 
 
 def print_json(obj: Any) -> None:
@@ -109,7 +119,7 @@ def report_skip(outcome: Any, as_json: bool) -> None:
     """Say that a stage was up to date (human mode only)."""
     if outcome.skipped and not as_json:
         err_console.print(
-            f"[green]{outcome.key}[/] is up to date (same config and inputs); "
+            f"[green]{lit(outcome.key)}[/] is up to date (same config and inputs); "
             "use --force to rerun it"
         )
 

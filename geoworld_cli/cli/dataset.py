@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 import typer
 from rich.table import Table
 
-from geoworld_cli.cli.common import JsonOpt, console, err_console, handle_errors, print_json
+from geoworld_cli.cli.common import JsonOpt, console, err_console, handle_errors, lit, print_json
 
 dataset_app = typer.Typer(
     name="dataset",
@@ -138,11 +138,11 @@ def info(
         return
     _print_summary(summary)
     if episodes_out is not None:
-        err_console.print(f"wrote {len(episodes)} episodes to {episodes_out}")
+        err_console.print(f"wrote {len(episodes)} episodes to {lit(episodes_out)}")
 
 
 def _print_summary(s: dict) -> None:
-    overview = Table(title=f"{s['dataset']} dataset at {s['root']}")
+    overview = Table(title=lit(f"{s['dataset']} dataset at {s['root']}"))
     overview.add_column("item")
     overview.add_column("value", justify="right")
     spv = s["steps_per_video"]

@@ -14,6 +14,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    lit,
     print_json,
 )
 
@@ -98,11 +99,13 @@ def demo(
         if as_json:
             return
         if event == "start":
-            err_console.print(f"[bold cyan]▶ {name}[/]", highlight=False)
+            err_console.print(f"[bold cyan]▶ {lit(name)}[/]", highlight=False)
         elif info.get("skipped"):
-            err_console.print(f"  [green]up to date[/] ({info['run']})", highlight=False)
+            err_console.print(f"  [green]up to date[/] ({lit(info['run'])})", highlight=False)
         else:
-            err_console.print(f"  done in {info['seconds']:.1f} s ({info['run']})", highlight=False)
+            err_console.print(
+                f"  done in {info['seconds']:.1f} s ({lit(info['run'])})", highlight=False
+            )
 
     result = run_demo(run, cfg, force=force, reporter=reporter, progress=not as_json)
     if as_json:
@@ -112,6 +115,6 @@ def demo(
     # The Markdown table as text: it stays readable at any terminal width and pastes as is.
     table = result.markdown.split("\n\n## ")[0]
     console.print(table, soft_wrap=True, markup=False, highlight=False)
-    console.print(f"results: {result.results_json}")
+    console.print(f"results: {result.results_json}", markup=False)
     for name, path in sorted(result.plots.items()):
-        console.print(f"plot {name}: {path}")
+        console.print(f"plot {name}: {path}", markup=False)

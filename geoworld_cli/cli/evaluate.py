@@ -106,7 +106,9 @@ def evaluate(
             "[green]evaluate[/] is up to date (same config and plans); use --force to rerun it"
         )
     console.print(_results_table(result.report))
-    console.print(f"wrote {result.markdown_path} and {result.json_path}", soft_wrap=True)
+    console.print(
+        f"wrote {result.markdown_path} and {result.json_path}", soft_wrap=True, markup=False
+    )
 
 
 def _results_table(report: dict):

@@ -18,6 +18,7 @@ from geoworld_cli.cli.common import (
     err_console,
     handle_errors,
     human_bytes,
+    lit,
     open_run,
     print_json,
 )
@@ -205,7 +206,7 @@ def extract(
         result = run_extract(rd, cfg, force=force, progress=bar)
     if result.skipped:
         err_console.print(
-            f"[green]{result.key}[/] is up to date (same config and inputs); use --force to "
+            f"[green]{lit(result.key)}[/] is up to date (same config and inputs); use --force to "
             "rerun it"
         )
     _summary(result)
@@ -221,7 +222,7 @@ class _JsonProgress:
         pass
 
     def notice(self, message: str) -> None:
-        err_console.print(f"[yellow]notice:[/] {message}", highlight=False)
+        err_console.print(f"[yellow]notice:[/] {lit(message)}", highlight=False)
 
 
 class _BarProgress:
@@ -274,18 +275,18 @@ class _BarProgress:
         self._progress.update(self._task, advance=videos, rate=rate)
 
     def notice(self, message: str) -> None:
-        self._progress.console.print(f"[yellow]notice:[/] {message}", highlight=False)
+        self._progress.console.print(f"[yellow]notice:[/] {lit(message)}", highlight=False)
 
 
 def _summary(result) -> None:
     from rich.table import Table
 
-    table = Table(title=f"extract → {result.out}", show_header=False)
+    table = Table(title=lit(f"extract → {result.out}"), show_header=False)
     table.add_column("what")
     table.add_column("value")
-    table.add_row("stage", result.key + (" (merged)" if result.merged else ""))
-    table.add_row("dataset / split", f"{result.dataset} / {result.split}")
-    table.add_row("encoder", f"{result.encoder} ({result.feature_dim}-d)")
+    table.add_row("stage", lit(result.key + (" (merged)" if result.merged else "")))
+    table.add_row("dataset / split", lit(f"{result.dataset} / {result.split}"))
+    table.add_row("encoder", lit(f"{result.encoder} ({result.feature_dim}-d)"))
     table.add_row(
         "videos",
         f"{result.videos_ok} ok, {result.videos_failed} failed, {result.videos_skipped} "

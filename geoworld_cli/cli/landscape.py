@@ -155,7 +155,7 @@ def _print_summary(result) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=f"analysis in {result.out_dir}")
+    table = Table(title=escape(f"analysis in {result.out_dir}"))
     for col in ("model", "geometry", "radius", "episodes", "energy at s"):
         table.add_column(col, justify="left" if col in ("model", "geometry") else "right")
     for m in result.summary.get("models", []):
@@ -175,4 +175,6 @@ def _print_summary(result) -> None:
     console.print(delta)
     for note in result.summary.get("notes", []):
         err_console.print(f"[yellow]note:[/] {escape(note)}")
-    console.print(f"wrote {len(result.files)} files to {result.out_dir}", soft_wrap=True)
+    console.print(
+        f"wrote {len(result.files)} files to {result.out_dir}", soft_wrap=True, markup=False
+    )

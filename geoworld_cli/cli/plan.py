@@ -21,6 +21,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    lit,
     open_run,
     print_json,
 )
@@ -224,7 +225,7 @@ def plan(
                 results.append(s)
                 if s.skipped and not as_json:
                     err_console.print(
-                        f"[green]{s.key}[/] is up to date (same config and inputs); "
+                        f"[green]{lit(s.key)}[/] is up to date (same config and inputs); "
                         "use --force to rerun it"
                     )
             if cfg.method in ("cem", "exhaustive"):
@@ -292,7 +293,7 @@ def _print_tables(results: list, gaps: list, run: Any) -> None:
             return "-"
         return f"{value:.0f}" if value >= 100 else f"{value:.1f}"
 
-    table = Table(title=f"plans — run {run}", caption="* up to date (not rerun)")
+    table = Table(title=lit(f"plans — run {run}"), caption="* up to date (not rerun)")
     cols = ("method", "ckpt", "T", "n", "SR", "mAcc", "mIoU", "ep/s", "E(pred)", "E(gt)")
     for col in cols:
         left = col in ("method", "ckpt")

@@ -5,7 +5,15 @@ from __future__ import annotations
 import typer
 from rich.table import Table
 
-from geoworld_cli.cli.common import DEFAULT_RUN, JsonOpt, RunOpt, console, handle_errors, print_json
+from geoworld_cli.cli.common import (
+    DEFAULT_RUN,
+    JsonOpt,
+    RunOpt,
+    console,
+    handle_errors,
+    lit,
+    print_json,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -46,9 +54,9 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         print_json({"run": str(run), "stages": rows})
         return
     if not rows:
-        console.print(f"run [bold]{run}[/]: no stage has run yet")
+        console.print(f"run [bold]{lit(run)}[/]: no stage has run yet")
         return
-    table = Table(title=f"run {run}")
+    table = Table(title=lit(f"run {run}"))
     table.add_column("stage", no_wrap=True)
     table.add_column("state", no_wrap=True)
     table.add_column("started (UTC)", no_wrap=True)
@@ -60,11 +68,11 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         colour = colours.get(r["state"], "magenta")
         dur = f"{r['duration_s']:.1f} s" if isinstance(r["duration_s"], int | float) else "-"
         table.add_row(
-            r["stage"],
+            lit(r["stage"]),
             f"[{colour}]{r['state']}[/]",
             (r["started_at"] or "-")[5:19].replace("T", " ") or "-",
             dur,
             (r["config_hash"] or "-")[:8],
-            r["detail"][:80],
+            lit(r["detail"][:80]),
         )
     console.print(table)

@@ -15,6 +15,7 @@ from geoworld_cli.cli.common import (
     err_console,
     handle_errors,
     human_bytes,
+    lit,
     print_json,
 )
 
@@ -192,8 +193,8 @@ def _summary(r) -> None:
     from rich.table import Table
 
     if r.rendered == 0:
-        err_console.print(f"[green]{r.out}[/] is up to date (same config); nothing rendered")
-    table = Table(title=f"geoworld synth -> {r.out} ({r.layout} layout, {r.kind})")
+        err_console.print(f"[green]{lit(r.out)}[/] is up to date (same config); nothing rendered")
+    table = Table(title=lit(f"geoworld synth -> {r.out} ({r.layout} layout, {r.kind})"))
     for col in ("tasks", "actions", "videos", "frames", "bytes", "seconds", "videos/s"):
         table.add_column(col, justify="right")
     vps = f"{r.videos_per_s:.1f}" if r.rendered else "-"

@@ -26,6 +26,7 @@ from geoworld_cli.cli.common import (
     RunOpt,
     console,
     handle_errors,
+    lit,
     open_run,
     print_json,
     report_skip,
@@ -149,7 +150,7 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
 
     train = result.summary.get("training", {})
     data = result.summary.get("data", {})
-    table = Table(title=f"{result.stage} — run {run}")
+    table = Table(title=lit(f"{result.stage} — run {run}"))
     table.add_column("quantity")
     table.add_column("value", justify="right")
     rows = [

@@ -9,6 +9,7 @@ and what was expected. Each config's ``validate()`` checks ranges after types ar
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -28,9 +29,19 @@ def load_recipe(path: str | Path | None) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: byte {e.start}: not UTF-8 text (a TOML recipe is UTF-8)"
+        ) from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config file ({e.strerror})") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from e
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: nested too deeply") from None
 
 
 def recipe_section(recipe: dict[str, Any], stage: str, source: str) -> dict[str, Any]:
@@ -121,7 +132,13 @@ def coerce(value: Any, tp: Any, what: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{what}: got {value!r}, expected a number")
-        return float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond float range
+            raise ConfigError(f"{what}: got {value!r}, expected a finite number") from None
+        if not math.isfinite(value):
+            raise ConfigError(f"{what}: got {value!r}, expected a finite number")
+        return value
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{what}: got {value!r}, expected a string")
@@ -137,3 +154,22 @@ def check(condition: bool, key: str, value: Any, expected: str) -> None:
     """Range check helper for ``validate()``: ``check(x > 0, "lr", x, "a positive number")``."""
     if not condition:
         raise ConfigError(f"invalid {key} = {value!r}: expected {expected}")
+
+
+#: Largest seed accepted anywhere (torch and numpy take seeds in 0..2**63-1).
+MAX_SEED = 2**63 - 1
+
+
+def check_between(value: Any, key: str, low: float, high: float, what: str = "") -> None:
+    """``low <= value <= high`` or ConfigError, e.g. ``check_between(frames, "frames", 1, 512)``.
+
+    Options that size memory or time (frames, batch sizes, samples, steps) all have an upper
+    bound, so a typo such as ``--frames 100000`` is a clear error, not an out-of-memory kill.
+    """
+    kind = what or ("an integer" if isinstance(low, int) and isinstance(high, int) else "a number")
+    check(low <= value <= high, key, value, f"{kind} in [{low}, {high}]")
+
+
+def check_seed(value: Any, key: str = "seed") -> None:
+    """A seed is an integer in ``0..MAX_SEED``."""
+    check(0 <= value <= MAX_SEED, key, value, f"an integer in [0, {MAX_SEED}]")

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import build_config, check
+from geoworld_cli.config import build_config, check, check_between, check_seed
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
 
 GEOMETRIES = ("hyperbolic", "euclidean")
@@ -63,6 +63,9 @@ class DemoConfig:
         for key in ("sft_steps", "grl_steps", "samples", "elites", "iterations"):
             v = getattr(self, key)
             check(v is None or v >= 1, key, v, "a positive integer")
+            if v is not None:
+                check_between(v, key, 1, 10**9 if key.endswith("_steps") else 1_000_000)
+        check_seed(self.seed)
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.data import features as fs
 from geoworld_cli.data.types import ProcedureDataset, Video
 from geoworld_cli.errors import ConfigError, RunBusyError
@@ -64,6 +64,9 @@ PREFETCH_BYTES = 256 * 1024 * 1024
 MAX_FAILURES_IN_RESULT = 100
 
 DEFAULT_FRAMES = {"clip": 8, "image": 1}
+#: Bounds of the options that size memory: frames per clip, and frames decoded per batch.
+MAX_FRAMES = 256
+MAX_FRAMES_PER_BATCH = 16384
 #: Seconds; real steps last ~10 s (PDPP observes 3 s from a step's start), the procedural
 #: world's last about one second, so its windows are shorter.
 DEFAULT_WINDOW = {"clip": 3.0, "image": 2.0}
@@ -123,12 +126,30 @@ class ExtractConfig:
         check(self.part_videos >= 1, "part_videos", self.part_videos, "an integer >= 1")
         check(self.pixels_dim >= 1, "pixels_dim", self.pixels_dim, "an integer >= 1")
         check(self.pixels_size >= 1, "pixels_size", self.pixels_size, "an integer >= 1")
+        self._check_bounds()
         if self.shard is not None:
             parse_shard(self.shard)
         if self.encoder == "vjepa2" and not self.encoder_path:
             from geoworld_cli.encoders.vjepa2 import MISSING_WEIGHTS_HELP
 
             raise ConfigError(MISSING_WEIGHTS_HELP)
+
+    def _check_bounds(self) -> None:
+        """Upper bounds of the options that size memory (decoded frames held per batch)."""
+        check_between(self.frames, "frames", 1, MAX_FRAMES)
+        check_between(self.window, "window", 0.0, 3600.0, "a number of seconds")
+        check_between(self.end_tolerance, "end_tolerance", 0.0, 3600.0, "a number of seconds")
+        check_between(self.batch_size, "batch_size", 1, 4096)
+        check(
+            self.frames * self.batch_size <= MAX_FRAMES_PER_BATCH,
+            "batch_size",
+            self.batch_size,
+            f"frames x batch_size <= {MAX_FRAMES_PER_BATCH} (frames = {self.frames})",
+        )
+        check_between(self.part_videos, "part_videos", 1, 100_000)
+        check_between(self.pixels_dim, "pixels_dim", 1, 65536)
+        check_between(self.pixels_size, "pixels_size", 1, 1024)
+        check_seed(self.split_seed, "split_seed")
 
     def encoder_options(self) -> dict[str, Any]:
         """Keyword options for ``get_encoder(self.encoder, ...)``."""

@@ -46,7 +46,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
 
@@ -401,6 +401,14 @@ class LandscapeConfig:
             self.delta_base_points,
             f"an integer in [1, delta_size = {self.delta_size}]",
         )
+        check_between(self.grid, "grid", 3, 1001)
+        if self.radius is not None:
+            check_between(self.radius, "radius", 0.0, 1e3)
+        check_between(self.episodes, "episodes", 1, 100_000)
+        check_between(self.horizon, "horizon", 1, 256)
+        check_between(self.delta_subsets, "delta_subsets", 1, 100_000)
+        check_between(self.delta_size, "delta_size", 4, 20_000)
+        check_seed(self.seed)
 
 
 @dataclass

@@ -107,15 +107,18 @@ def info(
     as_json: JsonOpt = False,
 ) -> None:
     """Print tasks, step classes, videos, segments, anomalies and episodes per split/horizon."""
+    from geoworld_cli.config import check_seed
     from geoworld_cli.data.episodes import build_episodes, dataset_summary, write_episodes
     from geoworld_cli.data.loader import load_dataset
     from geoworld_cli.data.splits import apply_split
     from geoworld_cli.errors import ConfigError
+    from geoworld_cli.planning.planner import MAX_HORIZON
 
     horizons = horizon or list(DEFAULT_HORIZONS)
-    bad = [h for h in horizons if h < 1]
+    bad = [h for h in horizons if not 1 <= h <= MAX_HORIZON]
     if bad:
-        raise ConfigError(f"horizon: expected integers >= 1, got {bad}")
+        raise ConfigError(f"horizon: expected integers in [1, {MAX_HORIZON}], got {bad}")
+    check_seed(seed)
     ds = load_dataset(dataset, data_root, vocabulary=vocabulary, sort=sort)
     ds = apply_split(ds, split, split_files=split_file, seed=seed)
     summary = dataset_summary(ds, horizons, convention)

@@ -34,13 +34,13 @@ def demo(
         ),
     ] = Path("runs/demo"),
     preset: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--preset",
             help="Budget of every stage: 'test' (under 2 min on 2 CPU cores) or 'demo' "
-            "(under 10 min).",
+            "(under 10 min; the default, unless the recipe's [demo] table names one).",
         ),
-    ] = "demo",
+    ] = None,
     encoder: Annotated[
         str | None,
         typer.Option(

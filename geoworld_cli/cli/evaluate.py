@@ -79,9 +79,6 @@ def evaluate(
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
     from geoworld_cli.run import RunDir
 
-    paths = list(run) if run else [DEFAULT_RUN]
-    source = RunDir(from_run, create=False) if from_run is not None else None
-    runs = [RunDir(p, source=source, create=False) for p in paths]
     recipe = load_recipe(config)
     cfg = build_config(
         EvaluateConfig,
@@ -90,6 +87,9 @@ def evaluate(
         source=str(config),
         section="evaluate",
     )
+    paths = list(run) if run else [DEFAULT_RUN]
+    source = RunDir(from_run, create=False) if from_run is not None else None
+    runs = [RunDir(p, source=source, create=False) for p in paths]
     result = run_evaluate(runs, cfg, force=force)
     if as_json:
         print_json(

@@ -116,9 +116,6 @@ def landscape(
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.run import RunDir
 
-    paths = list(run) if run else [DEFAULT_RUN]
-    source = RunDir(from_run, create=False) if from_run is not None else None
-    runs = [RunDir(p, source=source, create=False) for p in paths]
     overrides = {
         "grid": grid,
         "radius": radius,
@@ -140,6 +137,9 @@ def landscape(
         source=str(config),
         section="landscape",
     )
+    paths = list(run) if run else [DEFAULT_RUN]
+    source = RunDir(from_run, create=False) if from_run is not None else None
+    runs = [RunDir(p, source=source, create=False) for p in paths]
     result = run_landscape(runs, cfg, force=force)
     if as_json:
         print_json({"skipped": result.skipped, "out_dir": str(result.out_dir), **result.summary})

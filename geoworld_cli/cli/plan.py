@@ -174,52 +174,55 @@ def plan(
     any_model = any(m in ("cem", "exhaustive") for m in methods)
     any_cem = "cem" in methods
     prior_keys = ("prior_weight", "prior_smoothing", "prior_start")
+    configs = []
+    for m in methods:  # every config is validated before the run directory is touched
+        uses_model = m in ("cem", "exhaustive")
+        # A recipe's or the command line's checkpoint applies to the model methods only.
+        # ... and the step prior to cem only (alone, another method rejects a weight > 0).
+        prior_applies = m == "cem" or not any_cem
+        values = {
+            k: v
+            for k, v in section.items()
+            if k != "method"
+            and (uses_model or k != "checkpoint")
+            and (prior_applies or k not in prior_keys)
+        }
+        cfg = build_config(
+            PlanConfig,
+            values,
+            _given(
+                method=m,
+                horizons=horizon,
+                # with model-free methods only, a --checkpoint is a mistake: let it fail
+                checkpoint=checkpoint if uses_model or not any_model else None,
+                samples=samples,
+                elites=elites,
+                iterations=iterations,
+                smoothing=smoothing,
+                alpha=alpha,
+                restrict_to_task=restrict_to_task,
+                split=split,
+                seed=seed,
+                max_batch=max_batch,
+                convention=convention,
+                device=device,
+                sharing=sharing,
+                retrieval_metric=retrieval_metric,
+                exhaustive_limit=exhaustive_limit,
+                goal_projection=goal_projection,
+                precision=precision,
+                prior_weight=prior_weight if prior_applies else None,
+                prior_smoothing=prior_smoothing if prior_applies else None,
+                prior_start=prior_start if prior_applies else None,
+            ),
+            source=source,
+            section="plan",
+        )
+        configs.append(cfg)
     rd = open_run(run, from_run)
     results, gaps = [], []
     with _Progress(progress and not as_json) as bar:
-        for m in methods:
-            uses_model = m in ("cem", "exhaustive")
-            # A recipe's or the command line's checkpoint applies to the model methods only.
-            # ... and the step prior to cem only (alone, another method rejects a weight > 0).
-            prior_applies = m == "cem" or not any_cem
-            values = {
-                k: v
-                for k, v in section.items()
-                if k != "method"
-                and (uses_model or k != "checkpoint")
-                and (prior_applies or k not in prior_keys)
-            }
-            cfg = build_config(
-                PlanConfig,
-                values,
-                _given(
-                    method=m,
-                    horizons=horizon,
-                    # with model-free methods only, a --checkpoint is a mistake: let it fail
-                    checkpoint=checkpoint if uses_model or not any_model else None,
-                    samples=samples,
-                    elites=elites,
-                    iterations=iterations,
-                    smoothing=smoothing,
-                    alpha=alpha,
-                    restrict_to_task=restrict_to_task,
-                    split=split,
-                    seed=seed,
-                    max_batch=max_batch,
-                    convention=convention,
-                    device=device,
-                    sharing=sharing,
-                    retrieval_metric=retrieval_metric,
-                    exhaustive_limit=exhaustive_limit,
-                    goal_projection=goal_projection,
-                    precision=precision,
-                    prior_weight=prior_weight if prior_applies else None,
-                    prior_smoothing=prior_smoothing if prior_applies else None,
-                    prior_start=prior_start if prior_applies else None,
-                ),
-                source=source,
-                section="plan",
-            )
+        for cfg in configs:
             res = run_plan(rd, cfg, force=force, progress=bar.update)
             for s in res.sets:
                 results.append(s)

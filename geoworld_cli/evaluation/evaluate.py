@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
@@ -39,6 +39,7 @@ class EvaluateConfig:
     def validate(self) -> None:
         if self.batch_size is not None:
             check(self.batch_size >= 1, "batch_size", self.batch_size, "a positive integer")
+            check_between(self.batch_size, "batch_size", 1, 10**9)
             if self.miou not in ("batch", "cumulative"):
                 raise ConfigError(
                     f"batch_size = {self.batch_size} only applies to miou = 'batch' or "

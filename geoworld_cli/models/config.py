@@ -18,7 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from geoworld_cli.config import build_config, check
+from geoworld_cli.config import build_config, check, check_between
 from geoworld_cli.errors import ConfigError
 
 PresetName = Literal["tiny", "small", "base", "paper"]
@@ -31,6 +31,21 @@ PRESETS: dict[str, dict[str, int]] = {
     "base": {"state_dim": 256, "depth": 8, "width": 512, "heads": 8},
     "paper": {"state_dim": 1024, "depth": 24, "width": 1024, "heads": 16},
 }
+
+
+#: Upper bounds of the size fields: a checkpoint's metadata or a recipe beyond them is refused
+#: before any model is built (a depth of 200,000 would take gigabytes just to construct).
+MAX_SIZES = {
+    "feature_dim": 65536,
+    "num_actions": 1_000_000,
+    "action_dim": 65536,
+    "state_dim": 16384,
+    "depth": 256,
+    "width": 16384,
+    "heads": 256,
+    "max_steps": 65536,
+}
+MAY_BE_ZERO = ("feature_dim", "num_actions", "action_dim")
 
 
 @dataclass
@@ -128,6 +143,11 @@ class ModelConfig:
         check(self.head in ("geodesic", "expmap0"), "head", self.head, "'geodesic' or 'expmap0'")
         check(0 <= self.dropout < 1, "dropout", self.dropout, "a number in [0, 1)")
         check(0 <= self.ema_decay <= 1, "ema_decay", self.ema_decay, "a number in [0, 1]")
+        for key, high in MAX_SIZES.items():
+            check_between(getattr(self, key), key, 0 if key in MAY_BE_ZERO else 1, high)
+        check_between(self.mlp_ratio, "mlp_ratio", 0.0, 64.0)
+        check_between(self.clip_r, "clip_r", 0.0, 1e3)
+        check_between(self.c_max, "c_max", 0.0, 1e4)
         if self.num_actions > 0 and self.action_dim > 0:
             raise ConfigError(
                 f"invalid action_dim = {self.action_dim}: expected 0 with discrete actions "

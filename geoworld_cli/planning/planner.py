@@ -52,7 +52,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.errors import ConfigError, DataError, RunError
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
 from geoworld_cli.run import RunDir, atomic_path, atomic_write_json, execute_stage
@@ -65,6 +65,10 @@ MODEL_FILE = "model.safetensors"
 
 #: Fields that only change speed or memory, not the plans (kept out of the config hash).
 PERFORMANCE_FIELDS = ("max_batch", "device", "sharing", "episode_block")
+
+
+#: Longest plan accepted (the episode tables and every model are far shorter).
+MAX_HORIZON = 256
 
 
 @dataclass
@@ -180,6 +184,22 @@ class PlanConfig:
             self.prior_start,
             "'window' or 'video'",
         )
+        self._check_bounds()
+
+    def _check_bounds(self) -> None:
+        """Upper bounds of the options that size memory or time, and the seed range."""
+        for h in self.horizons:
+            check_between(h, "horizon", 1, MAX_HORIZON)
+        check_between(self.samples, "samples", 2, 1_000_000)
+        check_between(self.iterations, "iterations", 1, 100_000)
+        check_between(self.smoothing, "smoothing", 0.0, 1e6)
+        check_between(self.max_batch, "max_batch", 1, 10_000_000)
+        check_between(self.exhaustive_limit, "exhaustive_limit", 1, 10**10)
+        check_between(self.oracle_max_states, "oracle_max_states", 1, 10**10)
+        check_between(self.episode_block, "episode_block", 1, 1_000_000)
+        check_between(self.prior_weight, "prior_weight", 0.0, 1e6)
+        check_between(self.prior_smoothing, "prior_smoothing", 0.0, 1e6)
+        check_seed(self.seed)
 
     @property
     def uses_prior(self) -> bool:

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 import torch
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between
 from geoworld_cli.errors import RunError
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
@@ -82,6 +82,8 @@ class GRLConfig:
         check(0 < self.gamma <= 1, "gamma", self.gamma, "a number in (0, 1]")
         check(self.beta >= 0, "beta", self.beta, "a number >= 0")
         check(self.horizon >= 1, "horizon", self.horizon, "an integer >= 1")
+        check_between(self.beta, "beta", 0.0, 1e6)
+        check_between(self.horizon, "horizon", 1, 4096)
         check(
             1 <= self.min_horizon <= self.horizon,
             "min_horizon",

@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import torch
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
 from geoworld_cli.training.losses import AntiCollapse, Batch, sft_loss
@@ -94,8 +94,14 @@ class SFTConfig:
         validate_common(self)
         check(0 <= self.lam <= 1, "lam", self.lam, "a number in [0, 1]")
         check(self.window >= 1, "window", self.window, "an integer >= 1")
+        check_between(self.window, "window", 1, 4096)
         if self.curvature is not None:
             check(self.curvature > 0, "curvature", self.curvature, "a positive number")
+            check_between(self.curvature, "curvature", 0.0, 1e4)
+        for key in ("ema_decay", "dropout"):
+            value = getattr(self, key)
+            if value is not None:
+                check_between(value, key, 0.0, 1.0)
         self.anti_collapse().validate()
 
     def anti_collapse(self) -> AntiCollapse:

@@ -47,7 +47,7 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from geoworld_cli.config import check
+from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.errors import ConfigError, GeoWorldError, RunError
 from geoworld_cli.run.atomic import atomic_path, atomic_write_text
 from geoworld_cli.run.rundir import RunDir
@@ -113,6 +113,34 @@ def validate_common(cfg: Any) -> None:
     check(cfg.weight_decay >= 0, "weight_decay", cfg.weight_decay, "a number >= 0")
     check(cfg.grad_clip >= 0, "grad_clip", cfg.grad_clip, "a number >= 0 (0 disables clipping)")
     check(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "'auto', 'cpu' or 'cuda'")
+    check_common_bounds(cfg)
+
+
+#: Upper bounds of the shared training options (memory: batch_size; time: the step counts).
+MAX_BATCH_SIZE = 65536
+MAX_TRAIN_STEPS = 10**9
+MAX_WEIGHT = 1e6
+
+
+def check_common_bounds(cfg: Any) -> None:
+    """Upper bounds (and the seed range) of the options SFTConfig and GRLConfig share."""
+    check_between(cfg.lr, "lr", 0.0, 10.0)
+    check_between(cfg.start_lr, "start_lr", 0.0, 10.0)
+    check_between(cfg.final_lr, "final_lr", 0.0, 10.0)
+    for key in ("warmup_steps", "constant_steps", "decay_steps", "checkpoint_every", "log_every"):
+        check_between(getattr(cfg, key), key, 0, MAX_TRAIN_STEPS)
+    if cfg.max_steps is not None:
+        check_between(cfg.max_steps, "max_steps", 1, MAX_TRAIN_STEPS)
+    check_between(cfg.nonfinite_retries, "nonfinite_retries", 0, 1000)
+    check_between(cfg.batch_size, "batch_size", 1, MAX_BATCH_SIZE)
+    check_between(cfg.weight_decay, "weight_decay", 0.0, 100.0)
+    check_between(cfg.grad_clip, "grad_clip", 0.0, MAX_WEIGHT)
+    for key in ("predictive_weight", "instance_weight", "variance_weight", "variance_floor"):
+        if hasattr(cfg, key):
+            check_between(getattr(cfg, key), key, 0.0, MAX_WEIGHT)
+    if hasattr(cfg, "temperature"):
+        check_between(cfg.temperature, "temperature", 1e-6, 1e6)
+    check_seed(cfg.seed)
 
 
 def anti_collapse_from(cfg: Any):

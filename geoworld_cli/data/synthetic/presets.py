@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import build_config, check
+from geoworld_cli.config import build_config, check, check_between, check_seed
 from geoworld_cli.errors import ConfigError
 
 Layout = Literal["crosstask", "coin"]
@@ -152,6 +152,9 @@ class SynthConfig:
             self.max_videos,
             "a positive number of videos",
         )
+        if self.max_videos is not None:
+            check_between(self.max_videos, "max_videos", 1, 10_000_000)
+        check_seed(self.seed)
 
     @property
     def difficulty_params(self) -> DifficultyParams:

@@ -582,6 +582,8 @@ def run_landscape(runs: list[RunDir], cfg: LandscapeConfig, force: bool = False)
     roots = [r.root.resolve() for r in runs]
     if len(set(roots)) != len(roots):
         raise RunError("the same run was given twice: " + ", ".join(str(r.root) for r in runs))
+    for run in runs:
+        run.read_manifest()  # a damaged run is an error, not "no trained model"
     models, notes = model_runs(runs, cfg.checkpoint)
     if not models:
         raise RunError(

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import fcntl
 import json
 import os
@@ -29,6 +30,8 @@ from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import MISSING, path_fingerprint
 
 MANIFEST = "manifest.json"
+#: errno values meaning "this run directory cannot be written" (not "the disk is full").
+READ_ONLY_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 #: Stages in pipeline order (``status`` lists them in this order).
 STAGES = ("synth", "extract", "sft", "grl", "plan", "evaluate", "landscape", "demo")
@@ -36,6 +39,47 @@ STAGES = ("synth", "extract", "sft", "grl", "plan", "evaluate", "landscape", "de
 
 def now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+#: Types of the record fields that status and the up-to-date check read.
+_RECORD_FIELDS: dict[str, tuple[type, ...]] = {
+    "status": (str,),
+    "config_hash": (str,),
+    "outputs_fingerprint": (str,),
+    "out_dir": (str,),
+    "inputs": (dict,),
+    "outputs": (list,),
+    "result": (dict,),
+    "started_at": (str,),
+    "ended_at": (str,),
+    "duration_s": (int, float),
+    "error": (str,),
+}
+
+
+def check_manifest_shape(data: dict[str, Any], damaged: Any) -> None:
+    """Raise ``damaged(why)`` unless ``data`` is a manifest the run can read.
+
+    Shape: ``{"stages": {key: record}}``; a record is an object whose known fields have the
+    types in ``_RECORD_FIELDS`` (null allowed), and whose ``inputs`` map names to
+    ``{"path": str, "fingerprint": str}``.
+    """
+    stages = data["stages"]
+    if not isinstance(stages, dict):
+        raise damaged(f"'stages' must be an object, got {type(stages).__name__}")
+    for key, rec in stages.items():
+        if not isinstance(rec, dict):
+            raise damaged(f"stage '{key}' must be an object, got {type(rec).__name__}")
+        for name, types in _RECORD_FIELDS.items():
+            value = rec.get(name)
+            if value is not None and (not isinstance(value, types) or isinstance(value, bool)):
+                raise damaged(f"stages.{key}.{name} has the wrong type ({type(value).__name__})")
+        for name, inp in (rec.get("inputs") or {}).items():
+            ok = isinstance(inp, dict) and all(
+                isinstance(inp.get(k), str) for k in ("path", "fingerprint")
+            )
+            if not ok:
+                raise damaged(f"stages.{key}.inputs.{name} must be {{path, fingerprint}}")
 
 
 class RunDir:
@@ -46,6 +90,7 @@ class RunDir:
     ):
         self.root = Path(root)
         self.source = source
+        self.read_only = False  # set once a lock could not be created (read-only run)
         if self.root.exists() and not self.root.is_dir():
             raise RunError(f"run directory {self.root} exists but is not a folder")
         if create:
@@ -71,11 +116,25 @@ class RunDir:
         if not self.manifest_path.exists():
             return {"version": __version__, "stages": {}}
         try:
-            data = json.loads(self.manifest_path.read_text())
-        except json.JSONDecodeError as e:
-            raise RunError(f"{self.manifest_path}: not valid JSON ({e}); the run is damaged") from e
+            data = json.loads(self.manifest_path.read_bytes().decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            reason = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+            raise self._damaged(f"not valid JSON ({reason})") from None
+        except OSError as e:
+            raise RunError(
+                f"{self.manifest_path}: cannot read the manifest ({e.strerror})"
+            ) from None
+        if not isinstance(data, dict):
+            raise self._damaged(f"expected a JSON object, got {type(data).__name__}")
         data.setdefault("stages", {})
+        check_manifest_shape(data, self._damaged)
         return data
+
+    def _damaged(self, why: str) -> RunError:
+        return RunError(
+            f"run directory damaged: {self.manifest_path}: {why}; move the run aside or "
+            "delete the broken stage records to start them again"
+        )
 
     def record(self, key: str) -> dict[str, Any] | None:
         return self.read_manifest()["stages"].get(key)
@@ -94,8 +153,11 @@ class RunDir:
     @contextlib.contextmanager
     def _flock(self, name: str, blocking: bool) -> Iterator[None]:
         lock_dir = self.root / ".locks"
-        lock_dir.mkdir(exist_ok=True)
-        with open(lock_dir / f"{name}.lock", "a+") as f:
+        f = self._open_lock(lock_dir, name)
+        if f is None:  # a read-only run that has no lock file: nobody can write it either
+            yield
+            return
+        with f:
             flags = fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB)
             try:
                 fcntl.flock(f.fileno(), flags)
@@ -108,6 +170,21 @@ class RunDir:
                 yield
             finally:
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    def _open_lock(self, lock_dir: Path, name: str):
+        """The lock file, opened for writing; read-only when the run cannot be written (then
+        ``self.read_only`` is set), None when it cannot be opened at all in a read-only run."""
+        try:
+            lock_dir.mkdir(exist_ok=True)
+            return open(lock_dir / f"{name}.lock", "a+")
+        except OSError as e:
+            if e.errno not in READ_ONLY_ERRNOS:
+                raise
+        self.read_only = True
+        try:
+            return open(lock_dir / f"{name}.lock")
+        except OSError:
+            return None
 
     def stage_lock(self, key: str) -> contextlib.AbstractContextManager[None]:
         """Exclusive, non-blocking lock for one stage key; raises RunBusyError when held."""
@@ -150,6 +227,8 @@ class RunDir:
             return "interrupted", "killed while running; rerun resumes it"
         if status == "failed":
             return "failed", str(rec.get("error", ""))
+        if status == "interrupted":
+            return "interrupted", "interrupted (Ctrl-C); rerun resumes it"
         changed = [
             name
             for name, inp in rec.get("inputs", {}).items()

@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli import __version__
-from geoworld_cli.errors import GeoWorldError, StageFailed
+from geoworld_cli.errors import GeoWorldError, RunError, StageFailed
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
-from geoworld_cli.run.rundir import RunDir, now_iso
+from geoworld_cli.run.rundir import READ_ONLY_ERRNOS, RunDir, now_iso
 
 
 @dataclass
@@ -65,66 +65,103 @@ def execute_stage(
     process runs the same key, ``GeoWorldError`` for user mistakes (the record says failed), and
     ``StageFailed`` (chained to the original exception) for anything else.
     """
-    out = run.stage_dir(out_dir or key)
-    with run.stage_lock(key):
-        chash = config_hash(cfg)
-        fps = inputs_fingerprints(inputs)
-        prev = run.record(key)
-        if (
-            not force
-            and prev is not None
-            and prev.get("status") == "done"
-            and prev.get("config_hash") == chash
-            and prev.get("inputs") == fps
-            and prev.get("outputs_fingerprint") == path_fingerprint(out)
-        ):
-            return StageOutcome(key, True, prev.get("result", {}), prev)
+    try:
+        out = run.path(out_dir or key)
+        with run.stage_lock(key):
+            return _execute_locked(run, key, cfg, inputs, body, force, out)
+    except OSError as e:  # the run's own files (lock, config, manifest) could not be written
+        raise write_failure(run, key, e) from e
 
-        resolved = to_jsonable(cfg) if dataclasses.is_dataclass(cfg) else cfg
-        atomic_write_json(run.path("config", f"{key}.json"), resolved)
-        started = time.time()
-        run.update_record(
-            key,
-            status="running",
-            started_at=now_iso(),
-            ended_at=None,
-            duration_s=None,
-            config_hash=chash,
-            config=resolved,
-            inputs=fps,
-            version=__version__,
-            error=None,
+
+def write_failure(run: RunDir, key: str, e: OSError) -> GeoWorldError | StageFailed:
+    """The one-line error for a run directory that cannot be written: read-only → exit 2,
+    anything else (disk full, file too large, I/O error) → stage failed, exit 1."""
+    where = f" ({e.filename})" if e.filename else ""
+    if e.errno in READ_ONLY_ERRNOS:
+        return RunError(
+            f"run directory {run.root} cannot be written{where}: {e.strerror}; stage '{key}' "
+            "is not up to date and needs to write its artifacts there"
         )
-        ctx = StageContext(run=run, key=key, out=out, cfg=cfg, previous=prev)
+    return StageFailed(f"stage '{key}' failed: cannot write the run directory{where}: {e.strerror}")
+
+
+def _execute_locked(
+    run: RunDir,
+    key: str,
+    cfg: Any,
+    inputs: dict[str, Path],
+    body: Callable[[StageContext], dict[str, Any]],
+    force: bool,
+    out: Path,
+) -> StageOutcome:
+    chash = config_hash(cfg)
+    fps = inputs_fingerprints(inputs)
+    prev = run.record(key)
+    if (
+        not force
+        and prev is not None
+        and prev.get("status") == "done"
+        and prev.get("config_hash") == chash
+        and prev.get("inputs") == fps
+        and prev.get("outputs_fingerprint") == path_fingerprint(out)
+    ):
+        return StageOutcome(key, True, prev.get("result", {}), prev)
+    if run.read_only:
+        raise RunError(
+            f"run directory {run.root} is read-only; stage '{key}' is not up to date and "
+            "needs to write its artifacts there"
+        )
+
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = to_jsonable(cfg) if dataclasses.is_dataclass(cfg) else cfg
+    atomic_write_json(run.path("config", f"{key}.json"), resolved)
+    started = time.time()
+    run.update_record(
+        key,
+        status="running",
+        started_at=now_iso(),
+        ended_at=None,
+        duration_s=None,
+        config_hash=chash,
+        config=resolved,
+        inputs=fps,
+        version=__version__,
+        error=None,
+    )
+    ctx = StageContext(run=run, key=key, out=out, cfg=cfg, previous=prev)
+    try:
+        result = body(ctx)
+    except BaseException as e:
+        is_user = isinstance(e, GeoWorldError)
+        interrupted = isinstance(e, KeyboardInterrupt)
         try:
-            result = body(ctx)
-        except BaseException as e:
-            is_user = isinstance(e, GeoWorldError)
             run.update_record(
                 key,
-                status="failed",
+                status="interrupted" if interrupted else "failed",
                 ended_at=now_iso(),
                 duration_s=round(time.time() - started, 3),
-                error=f"{type(e).__name__}: {e}" if not is_user else str(e),
-                traceback=None if is_user else traceback.format_exc(limit=8),
+                error=None if interrupted else (str(e) if is_user else f"{type(e).__name__}: {e}"),
+                traceback=None if is_user or interrupted else traceback.format_exc(limit=8),
             )
-            if is_user or isinstance(e, KeyboardInterrupt | SystemExit):
-                raise
-            raise StageFailed(f"stage '{key}' failed: {type(e).__name__}: {e}") from e
-        result = to_jsonable(result or {})
-        rec = run.update_record(
-            key,
-            status="done",
-            ended_at=now_iso(),
-            duration_s=round(time.time() - started, 3),
-            outputs=sorted(
-                p.relative_to(run.root).as_posix()
-                for p in out.rglob("*")
-                if p.is_file() and not p.name.startswith(".")
-            ),
-            out_dir=out.relative_to(run.root).as_posix(),
-            outputs_fingerprint=path_fingerprint(out),
-            result=result,
-            traceback=None,
-        )
-        return StageOutcome(key, False, result, rec)
+        except OSError:  # disk still full: the record stays "running" (status: interrupted)
+            pass
+        if is_user or isinstance(e, KeyboardInterrupt | SystemExit):
+            raise
+        raise StageFailed(f"stage '{key}' failed: {type(e).__name__}: {e}") from e
+    result = to_jsonable(result or {})
+    rec = run.update_record(
+        key,
+        status="done",
+        ended_at=now_iso(),
+        duration_s=round(time.time() - started, 3),
+        outputs=sorted(
+            p.relative_to(run.root).as_posix()
+            for p in out.rglob("*")
+            if p.is_file() and not p.name.startswith(".")
+        ),
+        out_dir=out.relative_to(run.root).as_posix(),
+        outputs_fingerprint=path_fingerprint(out),
+        result=result,
+        traceback=None,
+    )
+    return StageOutcome(key, False, result, rec)

@@ -87,9 +87,51 @@ def _read(path: Path, header_only: bool) -> tuple[ModelConfig, dict[str, torch.T
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
+            header = {k: (f.get_slice(k).get_dtype(), f.get_slice(k).get_shape()) for k in f.keys()}
+            config = _config_from_metadata(path, meta)
+            check_header(path, config, header)  # before any tensor is read or model built
             tensors = {} if header_only else {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError) as e:
+    except (SafetensorError, OSError, ValueError, TypeError) as e:
         raise RunError(f"{path}: not a safetensors checkpoint ({e})") from e
+    return config, tensors
+
+
+#: safetensors dtypes a world model may be stored in (one of them for every tensor).
+FLOAT_DTYPES = ("F32", "F16", "BF16", "F64")
+
+
+def check_header(path: Path, config: ModelConfig, header: dict[str, tuple[str, list[int]]]) -> None:
+    """Check the tensors' dtypes and key shapes against the stored config (RunError otherwise).
+
+    Reads only the header (names, dtypes, shapes), so a checkpoint whose metadata claims a huge
+    model, or whose tensors are integers, is refused before anything is built or loaded.
+    """
+    dtypes = {dtype for dtype, _ in header.values()}
+    if not dtypes <= set(FLOAT_DTYPES) or len(dtypes) > 1:
+        raise RunError(
+            f"{path}: checkpoint tensors have dtypes {sorted(dtypes)}; expected one floating "
+            f"dtype ({', '.join(FLOAT_DTYPES)})"
+        )
+    blocks = {k.split(".")[2] for k in header if k.startswith("predictor.blocks.")}
+    if len(blocks) != config.depth:
+        raise RunError(
+            f"{path}: model_config says depth {config.depth}, but the checkpoint holds "
+            f"{len(blocks)} predictor blocks"
+        )
+    expected = {
+        "projection.linear.weight": [config.state_dim, config.feature_dim],
+        "predictor.state_encoder.weight": [config.width, config.state_dim],
+    }
+    for key, shape in expected.items():
+        got = header.get(key, (None, None))[1]
+        if got is not None and list(got) != shape:
+            raise RunError(
+                f"{path}: tensor '{key}' has shape {tuple(got)}, but model_config implies "
+                f"{tuple(shape)}"
+            )
+
+
+def _config_from_metadata(path: Path, meta: dict[str, str]) -> ModelConfig:
     if meta.get("format") != FORMAT or "model_config" not in meta:
         raise RunError(
             f"{path}: safetensors file without GeoWorld model metadata "
@@ -102,11 +144,11 @@ def _read(path: Path, header_only: bool) -> tuple[ModelConfig, dict[str, torch.T
         )
     try:
         values = json.loads(meta["model_config"])
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, RecursionError) as e:
         raise RunError(f"{path}: model_config metadata is not valid JSON ({e})") from e
     try:
         config = ModelConfig.from_dict(values, source=f"{path} model_config")
         config.validate(complete=True)
     except ConfigError as e:
         raise ConfigError(str(e) if str(path) in str(e) else f"{path}: {e}") from e
-    return config, tensors
+    return config

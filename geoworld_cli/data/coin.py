@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.loader import annotation_anomalies, find_videos, sort_segments
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, DataError
@@ -69,14 +70,18 @@ def read_database(path: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise DataError(path, None, "missing file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, None, f"cannot read file as UTF-8 text ({e})") from None
+    except UnicodeDecodeError as e:
+        raise DataError(path, f"byte {e.start}", "expected UTF-8 text") from None
+    except OSError as e:
+        raise DataError(path, None, f"cannot read file ({e.strerror})") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise DataError(
             path, f"line {e.lineno} column {e.colno}", f"broken JSON: {e.msg}"
         ) from None
+    except RecursionError:
+        raise DataError(path, None, "JSON nested too deeply") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("database"), dict):
         raise DataError(
             path, "database", "expected a top-level object whose 'database' maps video id -> entry"
@@ -130,9 +135,9 @@ def load_coin(root: Path, vocabulary: str | None = None, sort: bool = False) -> 
 
     raw: list[tuple[str, int, str | None, list[Segment], dict[str, Any]]] = []
     labels: dict[int, set[str]] = {}
-    negative = 0
     for vid, entry in db.items():
         key = f"database.{vid}"
+        check_id(path, key, "video id", vid)
         if not isinstance(entry, dict):
             raise DataError(path, key, "expected an object with recipe_type and annotation")
         recipe = _recipe_type(path, key, entry.get("recipe_type"))
@@ -150,7 +155,6 @@ def load_coin(root: Path, vocabulary: str | None = None, sort: bool = False) -> 
                     f"unknown step id {step}; {path.parent / ACTION_CSV} has Action Ids "
                     f"{min(taxonomy.actions)}..{max(taxonomy.actions)}",
                 )
-            negative += start < 0
             if label is not None:
                 labels.setdefault(step, set()).add(label)
             segs.append(Segment(step, step - 1, start, end, j))
@@ -163,7 +167,6 @@ def load_coin(root: Path, vocabulary: str | None = None, sort: bool = False) -> 
     anomalies = annotation_anomalies([segs for _, _, _, segs, _ in raw])
     anomalies.update(_taxonomy_anomalies(raw, taxonomy, labels, names))
     anomalies["unnamed_step_classes"] = unnamed
-    anomalies["negative_times"] = negative
 
     video_files = find_videos(path.parent / "videos")
     videos: dict[str, Video] = {}

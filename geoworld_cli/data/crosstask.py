@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.loader import annotation_anomalies, find_videos, sort_segments
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, DataError
@@ -67,7 +68,7 @@ def read_tasks(path: Path) -> list[Task]:
                 "truncated task block; expected 5 lines: task id, name, URL, number of steps, "
                 "comma-separated steps",
             )
-        task_id = block[0].strip()
+        task_id = check_id(path, f"line {i + 1}", "task id", block[0].strip())
         if "_" in task_id or "," in task_id:
             raise DataError(
                 path, f"line {i + 1}", f"task id {task_id!r} must not contain '_' or ','"
@@ -108,7 +109,9 @@ def read_video_rows(path: Path) -> list[VideoRow]:
                     path, f"line {n}", f"expected <task id>,<video id>,<url>, got {fields!r}"
                 )
             url = fields[2].strip() if len(fields) > 2 else ""
-            rows.append(VideoRow(fields[0].strip(), fields[1].strip(), url, n))
+            task_id = check_id(path, f"line {n}", "task id", fields[0].strip())
+            video_id = check_id(path, f"line {n}", "video id", fields[1].strip())
+            rows.append(VideoRow(task_id, video_id, url, n))
     return rows
 
 
@@ -212,6 +215,7 @@ def load_crosstask(
         task_id, sep, video_id = path.stem.partition("_")
         if not sep or not task_id or not video_id:
             raise DataError(path, None, "annotation file name must be <task id>_<video id>.csv")
+        check_id(path, None, "video id", video_id)
         if task_id not in primary_ids:
             if task_id in related_ids:
                 skipped_related += 1

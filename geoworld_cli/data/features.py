@@ -21,8 +21,9 @@ so a part file that exists and whose metadata names the current work id is compl
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -271,45 +272,54 @@ class FeatureStore:
                 "(after --shard runs, rerun without --shard to merge)"
             )
         try:
-            info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as e:
-            raise RunError(f"{info_path}: not valid JSON ({e}); rerun geoworld extract") from e
+            info = json.loads(info_path.read_bytes().decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            raise RunError(f"{info_path}: not valid JSON ({e}); rerun geoworld extract") from None
+        if not isinstance(info, dict):
+            raise RunError(f"{info_path}: expected a JSON object; rerun geoworld extract --force")
         if info.get("format") != FORMAT:
             raise RunError(
                 f"{info_path}: feature store format {info.get('format')!r}, this version reads "
                 f"{FORMAT}; rerun geoworld extract --force"
             )
-        dim = int(info["dim"])
+        dim, parts = info.get("dim"), info.get("parts")
+        if not isinstance(dim, int) or not isinstance(parts, list):
+            raise RunError(f"{info_path}: expected 'dim' and 'parts'; rerun geoworld extract")
         feats: list[np.ndarray] = []
         keys: list[Key] = []
-        for name in info["parts"]:
-            path = root / FEATURES_DIR / name
+        for name in parts:
+            path = root / FEATURES_DIR / str(name)
             if not path.is_file():
                 raise RunError(f"{path}: part file missing; rerun geoworld extract to rebuild it")
-            table = pq.read_table(path, columns=["video_id", "segment_index", "kind", "feature"])
-            col = table.column("feature").combine_chunks()
-            if col.type.list_size != dim:
-                raise RunError(f"{path}: features are {col.type.list_size}-d, info says {dim}")
-            values = col.flatten().to_numpy(zero_copy_only=False)
-            feats.append(values.astype(np.float32, copy=False).reshape(-1, dim))
-            keys.extend(
+            with _damaged_part(path):
+                table = pq.read_table(
+                    path, columns=["video_id", "segment_index", "kind", "feature"]
+                )
+                col = table.column("feature").combine_chunks()
+                if col.type.list_size != dim:
+                    raise RunError(f"{path}: features are {col.type.list_size}-d, info says {dim}")
+                values = col.flatten().to_numpy(zero_copy_only=False)
+                feats.append(values.astype(np.float32, copy=False).reshape(-1, dim))
+                keys.extend(
+                    zip(
+                        table.column("video_id").to_pylist(),
+                        table.column("segment_index").to_pylist(),
+                        table.column("kind").to_pylist(),
+                        strict=True,
+                    )
+                )
+        features = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)
+        with _damaged_part(root / "videos.parquet"):
+            videos = pq.read_table(root / "videos.parquet")
+        with _damaged_part(root / "failures.parquet"):
+            fail_table = pq.read_table(root / "failures.parquet")
+            failures = dict(
                 zip(
-                    table.column("video_id").to_pylist(),
-                    table.column("segment_index").to_pylist(),
-                    table.column("kind").to_pylist(),
+                    fail_table.column("video_id").to_pylist(),
+                    fail_table.column("reason").to_pylist(),
                     strict=True,
                 )
             )
-        features = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)
-        videos = pq.read_table(root / "videos.parquet")
-        fail_table = pq.read_table(root / "failures.parquet")
-        failures = dict(
-            zip(
-                fail_table.column("video_id").to_pylist(),
-                fail_table.column("reason").to_pylist(),
-                strict=True,
-            )
-        )
         return cls(root, info, features, keys, videos, failures)
 
     # --------------------------------------------------------------- properties
@@ -408,3 +418,15 @@ class FeatureStore:
             reason = self.videos.column("reason")[vids.index(video_id)].as_py()
             return f"video {status}" + (f": {reason}" if reason else "")
         return "video not in this extract"
+
+
+@contextlib.contextmanager
+def _damaged_part(path: Path) -> Iterator[None]:
+    """Turn an unreadable Parquet file of the extract into a RunError naming it (exit 2)."""
+    try:
+        yield
+    except (OSError, pa.ArrowException, KeyError, ValueError, TypeError) as e:
+        raise RunError(
+            f"{path}: damaged extract file ({type(e).__name__}: {e}); rerun geoworld extract "
+            "--force to rebuild it"
+        ) from None

@@ -106,7 +106,9 @@ def annotation_anomalies(segment_lists: list[list]) -> dict[str, int]:
       consecutive time-sorted runs where the later run starts before the earlier one ends and
       the runs share at least half of their step numbers (Jaccard >= 0.5);
     - ``duplicate_segments``: rows identical to an earlier row of the same video;
-    - ``empty_videos``: videos with no segment at all.
+    - ``empty_videos``: videos with no segment at all;
+    - ``negative_times``: segments that start before 0 s (kept as they are; the frame lookup
+      clamps them to the first frame).
     """
     counts = dict.fromkeys(
         (
@@ -116,6 +118,7 @@ def annotation_anomalies(segment_lists: list[list]) -> dict[str, int]:
             "double_annotated_videos",
             "duplicate_segments",
             "empty_videos",
+            "negative_times",
         ),
         0,
     )
@@ -124,6 +127,7 @@ def annotation_anomalies(segment_lists: list[list]) -> dict[str, int]:
             counts["empty_videos"] += 1
             continue
         starts = [s.start for s in segs]
+        counts["negative_times"] += sum(1 for t in starts if t < 0)
         if any(b < a for a, b in zip(starts, starts[1:], strict=False)):
             counts["unsorted_videos"] += 1
         pairs = _overlapping_pairs(segs)

@@ -276,3 +276,5 @@ def _load_json(path: Path) -> Any:
         raise DataError(
             path, f"line {e.lineno} column {e.colno}", f"broken JSON: {e.msg}"
         ) from None
+    except RecursionError:
+        raise DataError(path, None, "JSON nested too deeply") from None

@@ -3,8 +3,12 @@
 Resumable and idempotent: ``synth.json`` holds the hash of the content-defining config. Into a
 folder written with the same hash, a rerun rewrites nothing that is unchanged and renders only
 videos whose file is missing (video files appear atomically, so a present file is complete).
-A folder that is not empty and holds another config (or no ``synth.json``) is refused unless
-``force``, which first deletes what ``geoworld synth`` writes there.
+A folder that is not empty and holds another config is refused unless ``force``, which first
+deletes exactly the files the previous run listed in its ``synth.json`` (``files``; written
+before any of them), never anything else. A non-empty folder without such a list is refused
+even with ``force``, and so is an output folder that holds (or is inside) the annotations
+of ``--from-annotations``. Two ``synth`` runs into one folder are serialised by an exclusive
+lock on the folder itself (the second exits 3).
 
 Rendering is per video and depends only on that video's job (its own seed), so a process
 pool (``workers``) gives the same bytes as one process.
@@ -12,11 +16,12 @@ pool (``workers``) gives the same bytes as one process.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
-import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +32,7 @@ from geoworld_cli import __version__
 from geoworld_cli.data.synthetic.encode import write_mp4
 from geoworld_cli.data.synthetic.presets import DIFFICULTIES, NON_CONTENT_KEYS, SynthConfig
 from geoworld_cli.data.synthetic.render import make_geometry, make_look, render_video
+from geoworld_cli.data.synthetic.workers import ParentWatch
 from geoworld_cli.data.synthetic.writer import (
     DatasetPlan,
     RenderJob,
@@ -35,12 +41,13 @@ from geoworld_cli.data.synthetic.writer import (
     write_files,
     write_if_changed,
 )
-from geoworld_cli.errors import ConfigError
+from geoworld_cli.errors import ConfigError, RunBusyError
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 
 MANIFEST = "synth.json"
 MANIFEST_FORMAT = "geoworld-synth/1"
-#: Names ``geoworld synth`` may write in a dataset folder (removed by ``force``).
+#: Names ``geoworld synth`` may write at the top of a dataset folder (documentation; ``force``
+#: removes only the files listed in ``synth.json``).
 OUTPUTS = (
     "videos",
     "annotations",
@@ -102,7 +109,11 @@ def content_hash(cfg: SynthConfig) -> str:
 
 
 def prepare_output(out: Path, chash: str, force: bool) -> dict | None:
-    """Check ``out`` for reuse; return its manifest when it can be resumed, else None."""
+    """Check ``out`` for reuse; return its manifest when it can be resumed, else None.
+
+    With ``force``, a folder of another config loses the files its ``synth.json`` lists (and
+    nothing else); a non-empty folder without that list is refused either way.
+    """
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file; expected a folder for the dataset")
     if not out.exists() or not any(out.iterdir()):
@@ -110,24 +121,84 @@ def prepare_output(out: Path, chash: str, force: bool) -> dict | None:
     manifest = _read_manifest(out)
     if manifest is not None and manifest.get("config_hash") == chash and not force:
         return manifest
-    if not force:
-        why = (
-            f"it was written by another configuration (config hash {manifest.get('config_hash')}"
-            f", this one is {chash})"
-            if manifest is not None
-            else f"it has no {MANIFEST} (not written by geoworld synth)"
-        )
+    owned = _owned_files(out, manifest)
+    if owned is None:
         raise ConfigError(
-            f"--out {out} is not empty and {why}; pass --force to replace it or choose an "
-            "empty folder"
+            f"--out {out} is not empty and has no {MANIFEST} listing the files geoworld synth "
+            "wrote there; synth deletes only its own files, so choose an empty folder (or empty "
+            "this one yourself)"
         )
-    for name in OUTPUTS:
-        path = out / name
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path)
-        elif path.exists() or path.is_symlink():
-            path.unlink()
+    if not force:
+        raise ConfigError(
+            f"--out {out} is not empty and it was written by another configuration (config "
+            f"hash {manifest.get('config_hash')}, this one is {chash}); pass --force to replace "
+            "it or choose an empty folder"
+        )
+    remove_owned(out, owned)
     return None
+
+
+def _owned_files(out: Path, manifest: dict | None) -> list[str] | None:
+    """The relative paths a previous ``geoworld synth`` wrote into ``out`` (None if unknown)."""
+    files = manifest.get("files") if manifest is not None else None
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return None
+    root = out.resolve()
+    for rel in files:  # a tampered list must not reach outside the folder
+        if not (root / rel).resolve().is_relative_to(root) or rel in ("", "."):
+            return None
+    return files
+
+
+def remove_owned(out: Path, files: list[str]) -> None:
+    """Delete the listed files (and temp files a killed writer left beside them), the manifest
+    last, then the folders they leave empty. Nothing else in ``out`` is touched."""
+    folders: set[Path] = set()
+    for rel in sorted(files, key=lambda r: r == MANIFEST):
+        path = out / rel
+        if path.is_file() or path.is_symlink():
+            path.unlink()
+        for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+        parent = path.parent
+        while parent != out and out in parent.parents:
+            folders.add(parent)
+            parent = parent.parent
+    for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only when empty
+
+
+def check_source_and_output(cfg: SynthConfig, out: Path) -> None:
+    """Refuse an output folder that is, holds or lies inside the annotations it renders."""
+    if cfg.from_annotations is None:
+        return
+    source = Path(cfg.from_annotations).resolve()
+    roots = {source, source.parent} if source.is_file() else {source}
+    target = out.resolve()
+    for root in roots:
+        if target == root or root.is_relative_to(target) or target.is_relative_to(root):
+            raise ConfigError(
+                f"--out {out} and --from-annotations {cfg.from_annotations} overlap; write the "
+                "stand-in dataset to a folder outside the annotations (and not holding them)"
+            )
+
+
+@contextlib.contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """Exclusive lock on the dataset folder itself (no lock file); RunBusyError when held."""
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunBusyError(
+                f"--out {out} is busy: another geoworld synth is writing it; wait for it or "
+                "choose another folder"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def _read_manifest(out: Path) -> dict | None:
@@ -162,7 +233,12 @@ def _render_all(jobs: list[RenderJob], workers: int, progress: Progress | None) 
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=ParentWatch.install,
+        initargs=(os.getpid(),),
+    ) as pool:
         futures = [pool.submit(render_job, job) for job in jobs]
         for i, fut in enumerate(as_completed(futures), start=1):
             fut.result()
@@ -191,11 +267,29 @@ def run_synth(
     cfg.validate()
     t0 = time.perf_counter()
     out = Path(cfg.out)  # type: ignore[arg-type]
+    check_source_and_output(cfg, out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; expected a folder for the dataset")
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with output_lock(out):
+            return _run_locked(cfg, out, force, progress, t0)
+    except BaseException:
+        if created:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only if nothing was written
+        raise
+
+
+def _run_locked(
+    cfg: SynthConfig, out: Path, force: bool, progress: Progress | None, t0: float
+) -> SynthResult:
     chash = content_hash(cfg)
     previous = prepare_output(out, chash, force)
     plan = make_plan(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    written = write_files(out, layout_files(plan))
+    files = layout_files(plan)
+    owned = sorted({*files, *(j.path.relative_to(out).as_posix() for j in plan.jobs), MANIFEST})
     manifest = {
         "format": MANIFEST_FORMAT,
         "config_hash": chash,
@@ -205,18 +299,22 @@ def run_synth(
         "videos": len(plan.jobs),
         "frames": sum(j.timeline.n_frames for j in plan.jobs),
         "package_version": __version__,
+        "files": owned,
     }
-    if previous is None or previous.get("status") != "complete":
+    written = 0
+    if previous is None or previous.get("status") != "complete" or "files" not in previous:
+        # the list of files goes first, so a --force after a kill finds everything we wrote
         written += write_if_changed(
             out / MANIFEST, json_bytes({**manifest, "status": "incomplete"})
         )
+    written += write_files(out, files)
     todo = [j for j in plan.jobs if not j.path.is_file()]
     workers = cfg.workers or (os.cpu_count() or 1)
     _render_all(todo, workers, progress)
     written += write_if_changed(out / MANIFEST, json_bytes({**manifest, "status": "complete"}))
     seconds = time.perf_counter() - t0
     video_bytes = sum(j.path.stat().st_size for j in plan.jobs)
-    meta_bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) - video_bytes
+    meta_bytes = sum((out / rel).stat().st_size for rel in files) + (out / MANIFEST).stat().st_size
     return SynthResult(
         out=out,
         layout=plan.layout,

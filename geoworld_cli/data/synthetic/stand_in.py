@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli import __version__
+from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.synthetic.presets import SynthConfig
 from geoworld_cli.data.synthetic.procedural import (
     EFFECTS,
@@ -273,7 +274,7 @@ def plan_stand_in(cfg: SynthConfig) -> DatasetPlan:
         jobs.append(
             RenderJob(
                 video_id=vid,
-                path=out_videos / f"{vid}.mp4",
+                path=out_videos / f"{check_id(source, vid, 'video id', vid)}.mp4",
                 timeline=Timeline(n_frames, initial, tuple(spans)),
                 n_slots=cfg.slots,
                 size=cfg.size,
@@ -327,6 +328,8 @@ def _load_json(path: Path) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise DataError(path, None, f"cannot read JSON ({e})") from None
+    except RecursionError:
+        raise DataError(path, None, "JSON nested too deeply") from None
 
 
 def _crosstask_files(

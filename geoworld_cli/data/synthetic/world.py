@@ -372,6 +372,10 @@ def _read_json(path: Path, fmt: str) -> dict[str, Any]:
         raise DataError(path, None, "missing file (written by geoworld synth)") from None
     except json.JSONDecodeError as e:
         raise DataError(path, f"line {e.lineno}", f"broken JSON: {e.msg}") from None
+    except UnicodeDecodeError as e:
+        raise DataError(path, f"byte {e.start}", "expected UTF-8 text") from None
+    except RecursionError:
+        raise DataError(path, None, "JSON nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != fmt:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise DataError(path, "format", f"expected format {fmt!r}, got {got!r}")

@@ -49,7 +49,7 @@ import numpy as np
 from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.data import features as fs
 from geoworld_cli.data.types import ProcedureDataset, Video
-from geoworld_cli.errors import ConfigError, RunBusyError
+from geoworld_cli.errors import ConfigError, GeoWorldError, RunBusyError
 from geoworld_cli.run import RunDir, execute_stage
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 
@@ -71,6 +71,12 @@ MAX_FRAMES_PER_BATCH = 16384
 #: world's last about one second, so its windows are shorter.
 DEFAULT_WINDOW = {"clip": 3.0, "image": 2.0}
 DEFAULT_WINDOW_SYNTHETIC = {"clip": 0.5, "image": 0.5}
+
+
+class NothingExtracted(GeoWorldError):
+    """Every video of the extract failed or was skipped: the stage failed (exit 1)."""
+
+    exit_code = 1
 
 
 @dataclass
@@ -443,12 +449,12 @@ def _full_body(
     written += _write_tables(out, w, records, metas)
     summary = _summarise(records)
     if summary["videos_total"] and not summary["videos_ok"]:
-        note = (
+        first = next((r for r in records if r["status"] != "ok"), {})
+        raise NothingExtracted(
             f"no video could be extracted ({summary['videos_failed']} failed, "
-            f"{summary['videos_skipped']} skipped); see {out / 'failures.parquet'}"
+            f"{summary['videos_skipped']} skipped; first: {first.get('video_id')}: "
+            f"{first.get('reason')}); every reason is in {out / 'failures.parquet'}"
         )
-        w.notices.append(note)
-        progress.notice(note)
     feature_bytes = sum((feat_dir / fs.part_name(k)).stat().st_size for k in everything)
     enc = _encoder_of(metas)
     return {

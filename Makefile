@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CONSTRAINTS := constraints-cpu.txt
 
-.PHONY: install test lint test-slow demo clean
+.PHONY: install test lint test-slow test-faults demo clean
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,13 @@ test: lint
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -m slow
+
+# The whole fault suite (hostile inputs + fault injection); its counts are printed at the end
+# and written as JSON to $(FAULTS_JSON).
+FAULTS_JSON ?= runs/fault-suite.json
+test-faults: $(STAMP)
+	mkdir -p $(dir $(FAULTS_JSON))
+	GEOWORLD_FAULTS_JSON=$(FAULTS_JSON) $(BIN)/python -m pytest tests/faults -m '' -q
 
 demo: $(STAMP)
 	$(BIN)/geoworld demo --run runs/demo --preset demo

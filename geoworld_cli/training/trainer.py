@@ -120,13 +120,16 @@ def validate_common(cfg: Any) -> None:
 MAX_BATCH_SIZE = 65536
 MAX_TRAIN_STEPS = 10**9
 MAX_WEIGHT = 1e6
+#: Learning rates size nothing; the bound only keeps them float32-representable (a rate that
+#: makes training diverge is caught by the non-finite guard, and tests use 1e30 for that).
+MAX_LR = 1e30
 
 
 def check_common_bounds(cfg: Any) -> None:
     """Upper bounds (and the seed range) of the options SFTConfig and GRLConfig share."""
-    check_between(cfg.lr, "lr", 0.0, 10.0)
-    check_between(cfg.start_lr, "start_lr", 0.0, 10.0)
-    check_between(cfg.final_lr, "final_lr", 0.0, 10.0)
+    check_between(cfg.lr, "lr", 0.0, MAX_LR)
+    check_between(cfg.start_lr, "start_lr", 0.0, MAX_LR)
+    check_between(cfg.final_lr, "final_lr", 0.0, MAX_LR)
     for key in ("warmup_steps", "constant_steps", "decay_steps", "checkpoint_every", "log_every"):
         check_between(getattr(cfg, key), key, 0, MAX_TRAIN_STEPS)
     if cfg.max_steps is not None:

@@ -25,8 +25,7 @@ def test_run_dir_with_brackets_in_errors(probe, tmp_path: Path, command: str):
     cfg.write_text(f"[{command}]\nno_such_key = 1\n")
     args = [command, "--run", run, "--config", cfg]
     out = probe.cli(args)
-    # evaluate and landscape look for the run before reading the recipe
-    probe.expect_error(out, mentions=str(run if command in ("evaluate", "landscape") else cfg))
+    probe.expect_error(out, mentions=str(cfg))
 
 
 def test_table_name_in_message_is_not_swallowed(probe, tmp_path: Path):

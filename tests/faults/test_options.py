@@ -16,7 +16,7 @@ import pytest
 from geoworld_cli.cli.app import app
 
 HUGE_INTS = ["99999999999999999999", "-99999999999999999999"]
-BAD_FLOATS = ["inf", "-inf", "nan", "1e308", "-1e308"]
+BAD_FLOATS = ["nan", "inf", "-inf", "1e308", "-1e308"]
 #: Option names whose config key is spelled differently.
 KEY_ALIASES = {"T": "horizon", "lambda": "lam"}
 
@@ -57,10 +57,21 @@ def numeric_options() -> list[tuple[tuple[str, ...], str, str, type, int]]:
 
 
 OPTIONS = numeric_options()
+#: The default run tries one value per option (the first of each list); ``-m faults`` all.
 CASES = [
-    pytest.param(cmd, flag, pname, value, nargs, id=f"{' '.join(cmd)} {flag} {value}")
+    pytest.param(
+        cmd,
+        flag,
+        pname,
+        value,
+        nargs,
+        id=f"{' '.join(cmd)} {flag} {value}",
+        marks=() if i == 0 else pytest.mark.faults,
+    )
     for cmd, flag, pname, kind, nargs in OPTIONS
-    for value in (HUGE_INTS if kind is int else BAD_FLOATS)
+    for i, value in enumerate(
+        HUGE_INTS if kind is int else ["nan", "inf", "-inf", "1e308", "-1e308"]
+    )
 ]
 
 

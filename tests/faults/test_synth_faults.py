@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-PATH_IDS = ["/abs/path/x", "../../../x", "a/b", "..", ".hidden", "x\\y", "tab\tid", "", "z" * 300]
+ABSOLUTE = "ABSOLUTE"  # replaced by an absolute path under the test's folder
+PATH_IDS = [ABSOLUTE, "../../../x", "a/b", "..", ".hidden", "x\\y", "tab\tid", "", "z" * 300]
 
 
 def tree(root: Path) -> dict[str, str]:
@@ -50,6 +51,8 @@ def write_crosstask(root: Path, task_id: str = "101", vid: str = "v1") -> Path:
 
 @pytest.mark.parametrize("vid", PATH_IDS, ids=range(len(PATH_IDS)))
 def test_path_like_coin_ids_are_refused(probe, tmp_path: Path, vid: str):
+    outside = tmp_path / "outside" / "x"
+    vid = str(outside) if vid == ABSOLUTE else vid
     src = tmp_path / "src"
     src.mkdir()
     (src / "COIN.json").write_text(json.dumps(coin_json(["good", vid])))
@@ -59,7 +62,7 @@ def test_path_like_coin_ids_are_refused(probe, tmp_path: Path, vid: str):
     )
     probe.expect_error(out, mentions="video id")
     probe.data_check(tree(tmp_path) == before, f"synth wrote files for id {vid!r}")
-    probe.data_check(not Path("/abs/path/x.mp4").exists(), "wrote /abs/path/x.mp4")
+    probe.data_check(not outside.parent.exists(), f"wrote {outside}.mp4")
 
 
 @pytest.mark.parametrize("where", ["video", "task"])
@@ -211,6 +214,7 @@ def _children(pid: int) -> list[int]:
     return kids
 
 
+@pytest.mark.faults
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the workers")
 def test_workers_end_with_their_parent(probe, tmp_path: Path):
     proc = subprocess.Popen(

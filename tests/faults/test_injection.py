@@ -73,12 +73,15 @@ def _strip_timing(obj):
     return obj
 
 
-def digest(path: Path) -> str:
-    """Content of one artifact, independent of timings and of how it was (re)written."""
+def digest(path: Path, run: Path) -> str:
+    """Content of one artifact, independent of timings, of how it was (re)written and of
+    where the run lives (copies of a run hold their own absolute paths)."""
+    if path.suffix in (".json", ".jsonl", ".md"):
+        text = path.read_text().replace(str(run), "RUN")
     if path.suffix == ".json":
-        return json.dumps(_strip_timing(json.loads(path.read_text())), sort_keys=True)
+        return json.dumps(_strip_timing(json.loads(text)), sort_keys=True)
     if path.suffix == ".jsonl":
-        rows = [_strip_timing(json.loads(line)) for line in path.read_text().splitlines() if line]
+        rows = [_strip_timing(json.loads(line)) for line in text.splitlines() if line]
         return json.dumps(rows, sort_keys=True)
     if path.suffix == ".parquet":
         import pyarrow.parquet as pq
@@ -96,9 +99,7 @@ def digest(path: Path) -> str:
         return h.hexdigest()
     if path.suffix in (".md",):
         return "\n".join(
-            line
-            for line in path.read_text().splitlines()
-            if "ep/s" not in line and " s)" not in line
+            line for line in text.splitlines() if "ep/s" not in line and " s)" not in line
         )
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -113,7 +114,7 @@ def snapshot(run: Path, stage: str) -> dict[str, str]:
     for folder in stage_dirs(run, stage):
         for p in sorted(folder.rglob("*")):
             if p.is_file() and not p.name.startswith(".") and p.suffix != ".png":
-                out[p.relative_to(run).as_posix()] = digest(p)
+                out[p.relative_to(run).as_posix()] = digest(p, run)
     return out
 
 

@@ -66,7 +66,9 @@ def _strip_timing(obj):
         return {
             k: _strip_timing(v)
             for k, v in obj.items()
-            if not any(w in k.lower() for w in TIMING_WORDS) and k not in PROVENANCE_KEYS
+            if not any(w in k.lower() for w in TIMING_WORDS)
+            and not k.endswith("_s")  # seconds: plan_s, wall_s, ...
+            and k not in PROVENANCE_KEYS
         }
     if isinstance(obj, list):
         return [_strip_timing(v) for v in obj]
@@ -77,7 +79,7 @@ def digest(path: Path, run: Path) -> str:
     """Content of one artifact, independent of timings, of how it was (re)written and of
     where the run lives (copies of a run hold their own absolute paths)."""
     if path.suffix in (".json", ".jsonl", ".md"):
-        text = path.read_text().replace(str(run), "RUN")
+        text = path.read_text().replace(str(run), "RUN").replace(f'"{run.name}"', '"RUN"')
     if path.suffix == ".json":
         return json.dumps(_strip_timing(json.loads(text)), sort_keys=True)
     if path.suffix == ".jsonl":
@@ -281,8 +283,7 @@ def test_disk_full(reference, stage: str):
 
 
 def test_read_only_finished_run(reference):
-    run = reference["root"] / "readonly"
-    shutil.copytree(reference["run"], run, symlinks=True)
+    run = reference["run"]  # itself: a copy's stages are stale (inputs hold absolute paths)
     prefix = readonly_prefix(run)
     if prefix is None:
         pytest.skip("cannot bind-mount a folder read-only here (needs unshare -m and mount)")

@@ -121,6 +121,8 @@ def snapshot(run: Path, stage: str) -> dict[str, str]:
 
 
 def status_of(run: Path, stage: str) -> str:
+    if not (run / "manifest.json").exists():  # interrupted before the stage began
+        return "none"
     rec = json.loads((run / "manifest.json").read_text())["stages"]
     keys = [k for k in rec if k == stage or k.startswith(stage + ".") or k.startswith(stage + "-")]
     return ",".join(sorted(rec[k]["status"] for k in keys)) if keys else "none"

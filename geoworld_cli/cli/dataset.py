@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 import typer
 from rich.table import Table
 
-from geoworld_cli.cli.common import JsonOpt, console, err_console, handle_errors, print_json
+from geoworld_cli.cli.common import JsonOpt, console, err_console, handle_errors, lit, print_json
 
 dataset_app = typer.Typer(
     name="dataset",
@@ -107,15 +107,18 @@ def info(
     as_json: JsonOpt = False,
 ) -> None:
     """Print tasks, step classes, videos, segments, anomalies and episodes per split/horizon."""
+    from geoworld_cli.config import check_seed
     from geoworld_cli.data.episodes import build_episodes, dataset_summary, write_episodes
     from geoworld_cli.data.loader import load_dataset
     from geoworld_cli.data.splits import apply_split
     from geoworld_cli.errors import ConfigError
+    from geoworld_cli.planning.planner import MAX_HORIZON
 
     horizons = horizon or list(DEFAULT_HORIZONS)
-    bad = [h for h in horizons if h < 1]
+    bad = [h for h in horizons if not 1 <= h <= MAX_HORIZON]
     if bad:
-        raise ConfigError(f"horizon: expected integers >= 1, got {bad}")
+        raise ConfigError(f"horizon: expected integers in [1, {MAX_HORIZON}], got {bad}")
+    check_seed(seed)
     ds = load_dataset(dataset, data_root, vocabulary=vocabulary, sort=sort)
     ds = apply_split(ds, split, split_files=split_file, seed=seed)
     summary = dataset_summary(ds, horizons, convention)
@@ -138,11 +141,11 @@ def info(
         return
     _print_summary(summary)
     if episodes_out is not None:
-        err_console.print(f"wrote {len(episodes)} episodes to {episodes_out}")
+        err_console.print(f"wrote {len(episodes)} episodes to {lit(episodes_out)}")
 
 
 def _print_summary(s: dict) -> None:
-    overview = Table(title=f"{s['dataset']} dataset at {s['root']}")
+    overview = Table(title=lit(f"{s['dataset']} dataset at {s['root']}"))
     overview.add_column("item")
     overview.add_column("value", justify="right")
     spv = s["steps_per_video"]

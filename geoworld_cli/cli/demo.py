@@ -14,6 +14,7 @@ from geoworld_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    lit,
     print_json,
 )
 
@@ -34,13 +35,14 @@ def demo(
         ),
     ] = Path("runs/demo"),
     preset: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--preset",
             help="Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about "
-            "10 min) or 'benchmark' (3 seeds, under an hour).",
+            "10 min; the default, unless the recipe's [demo] table names one) or 'benchmark' "
+            "(3 seeds, under an hour).",
         ),
-    ] = "demo",
+    ] = None,
     encoder: Annotated[
         str | None,
         typer.Option(
@@ -112,11 +114,13 @@ def demo(
         if as_json:
             return
         if event == "start":
-            err_console.print(f"[bold cyan]▶ {name}[/]", highlight=False)
+            err_console.print(f"[bold cyan]▶ {lit(name)}[/]", highlight=False)
         elif info.get("skipped"):
-            err_console.print(f"  [green]up to date[/] ({info['run']})", highlight=False)
+            err_console.print(f"  [green]up to date[/] ({lit(info['run'])})", highlight=False)
         else:
-            err_console.print(f"  done in {info['seconds']:.1f} s ({info['run']})", highlight=False)
+            err_console.print(
+                f"  done in {info['seconds']:.1f} s ({lit(info['run'])})", highlight=False
+            )
 
     result = run_demo(run, cfg, force=force, reporter=reporter, progress=not as_json)
     if as_json:
@@ -131,6 +135,8 @@ def demo(
     console.print(results_table(report))  # the same table as `geoworld evaluate`
     if report.get("comparisons"):
         console.print(comparison_table(report))
-    console.print(f"results: {result.results_json} (Markdown beside it)", soft_wrap=True)
+    console.print(
+        f"results: {result.results_json} (Markdown beside it)", soft_wrap=True, markup=False
+    )
     for name, path in sorted(result.plots.items()):
-        console.print(f"plot {name}: {path}")
+        console.print(f"plot {name}: {path}", markup=False)

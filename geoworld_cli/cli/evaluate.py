@@ -163,4 +163,6 @@ def evaluate(
     console.print(results_table(result.report))
     if result.report.get("comparisons"):
         console.print(comparison_table(result.report))
-    console.print(f"wrote {result.markdown_path} and {result.json_path}", soft_wrap=True)
+    console.print(
+        f"wrote {result.markdown_path} and {result.json_path}", soft_wrap=True, markup=False
+    )

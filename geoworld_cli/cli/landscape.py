@@ -116,9 +116,6 @@ def landscape(
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.run import RunDir
 
-    paths = list(run) if run else [DEFAULT_RUN]
-    source = RunDir(from_run, create=False) if from_run is not None else None
-    runs = [RunDir(p, source=source, create=False) for p in paths]
     overrides = {
         "grid": grid,
         "radius": radius,
@@ -140,6 +137,9 @@ def landscape(
         source=str(config),
         section="landscape",
     )
+    paths = list(run) if run else [DEFAULT_RUN]
+    source = RunDir(from_run, create=False) if from_run is not None else None
+    runs = [RunDir(p, source=source, create=False) for p in paths]
     result = run_landscape(runs, cfg, force=force)
     if as_json:
         print_json({"skipped": result.skipped, "out_dir": str(result.out_dir), **result.summary})
@@ -155,7 +155,7 @@ def _print_summary(result) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=f"analysis in {result.out_dir}")
+    table = Table(title=escape(f"analysis in {result.out_dir}"))
     for col in ("model", "geometry", "radius", "episodes", "energy at s"):
         table.add_column(col, justify="left" if col in ("model", "geometry") else "right")
     for m in result.summary.get("models", []):
@@ -175,4 +175,6 @@ def _print_summary(result) -> None:
     console.print(delta)
     for note in result.summary.get("notes", []):
         err_console.print(f"[yellow]note:[/] {escape(note)}")
-    console.print(f"wrote {len(result.files)} files to {result.out_dir}", soft_wrap=True)
+    console.print(
+        f"wrote {len(result.files)} files to {result.out_dir}", soft_wrap=True, markup=False
+    )

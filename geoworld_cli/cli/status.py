@@ -5,7 +5,15 @@ from __future__ import annotations
 import typer
 from rich.markup import escape
 
-from geoworld_cli.cli.common import DEFAULT_RUN, JsonOpt, RunOpt, console, handle_errors, print_json
+from geoworld_cli.cli.common import (
+    DEFAULT_RUN,
+    JsonOpt,
+    RunOpt,
+    console,
+    handle_errors,
+    lit,
+    print_json,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -48,11 +56,11 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         print_json({"run": str(run), "stages": rows})
         return
     if not rows:
-        console.print(f"run [bold]{run}[/]: no stage has run yet")
+        console.print(f"run [bold]{lit(run)}[/]: no stage has run yet")
         return
     from geoworld_cli.cli.tables import summary_table
 
-    table = summary_table(f"run {run}")
+    table = summary_table(lit(f"run {run}"))
     table.add_column("stage", no_wrap=True)
     table.add_column("state", no_wrap=True)
     table.add_column("started (UTC)", no_wrap=True)
@@ -66,9 +74,9 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         state = f"[{colour}]{r['state']}[/]"
         if r["detail"]:
             notes.append((r["stage"], colour, r["state"], r["detail"]))
-            state += f" [{len(notes)}]"
+            state += f" \\[{len(notes)}]"
         table.add_row(
-            r["stage"],
+            lit(r["stage"]),
             state,
             (r["started_at"] or "-")[5:19].replace("T", " ") or "-",
             dur,
@@ -77,4 +85,4 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
     console.print(table)
     # Reasons go below the table as wrapped sentences, readable in 80 columns.
     for i, (stage, colour, state, detail) in enumerate(notes, 1):
-        console.print(f"[{i}] [bold]{stage}[/] [{colour}]{state}[/]: {escape(detail)}")
+        console.print(f"\\[{i}] [bold]{lit(stage)}[/] [{colour}]{state}[/]: {escape(detail)}")

@@ -28,6 +28,7 @@ from geoworld_cli.cli.common import (
     console,
     handle_errors,
     is_quiet,
+    lit,
     open_run,
     print_json,
     report_skip,
@@ -197,7 +198,7 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
 
     train = result.summary.get("training", {})
     data = result.summary.get("data", {})
-    table = summary_table(f"{result.stage} — run {run}")
+    table = summary_table(lit(f"{result.stage} — run {run}"))
     table.add_column("quantity")
     table.add_column("value", justify="right")
     rows = [

@@ -139,7 +139,7 @@ def check_common_bounds(cfg: Any) -> None:
     check_between(cfg.weight_decay, "weight_decay", 0.0, 100.0)
     check_between(cfg.grad_clip, "grad_clip", 0.0, MAX_WEIGHT)
     for key in ("predictive_weight", "instance_weight", "variance_weight", "variance_floor"):
-        if hasattr(cfg, key):
+        if getattr(cfg, key, None) is not None:  # None = the objective preset's value
             check_between(getattr(cfg, key), key, 0.0, MAX_WEIGHT)
     if hasattr(cfg, "temperature"):
         check_between(cfg.temperature, "temperature", 1e-6, 1e6)

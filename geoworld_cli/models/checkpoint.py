@@ -101,6 +101,8 @@ def _read(path: Path, header_only: bool) -> tuple[ModelConfig, dict[str, torch.T
 
 #: safetensors dtypes a world model may be stored in (one of them for every tensor).
 FLOAT_DTYPES = ("F32", "F16", "BF16", "F64")
+#: Tensors kept in float64 whatever the model's dtype (the curvature's log c, a scalar).
+FLOAT64_KEYS = ("geometry.log_c",)
 
 
 def check_header(path: Path, config: ModelConfig, header: dict[str, tuple[str, list[int]]]) -> None:
@@ -109,7 +111,8 @@ def check_header(path: Path, config: ModelConfig, header: dict[str, tuple[str, l
     Reads only the header (names, dtypes, shapes), so a checkpoint whose metadata claims a huge
     model, or whose tensors are integers, is refused before anything is built or loaded.
     """
-    dtypes = {dtype for dtype, _ in header.values()}
+    dtypes = {dtype for key, (dtype, _) in header.items() if key not in FLOAT64_KEYS}
+    dtypes |= {header[k][0] for k in FLOAT64_KEYS if k in header and header[k][0] != "F64"}
     if not dtypes <= set(FLOAT_DTYPES) or len(dtypes) > 1:
         raise RunError(
             f"{path}: checkpoint tensors have dtypes {sorted(dtypes)}; expected one floating "

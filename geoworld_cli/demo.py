@@ -59,7 +59,7 @@ class DemoConfig:
     horizons: list[int] | None = None
     seed: int = 0
     seeds: int | None = None
-    objective: Literal["paper", "anticollapse"] = "anticollapse"
+    objective: Literal["paper", "anticollapse"] = "paper"
     sft_steps: int | None = None
     grl_steps: int | None = None
     samples: int | None = None

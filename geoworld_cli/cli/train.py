@@ -288,8 +288,9 @@ def sft(
         str | None,
         typer.Option(
             "--objective",
-            help="paper (fixed exp0 projection, only c learnable, non-contrastive) or "
-            "anticollapse (trainable projection + InfoNCE terms; the default).",
+            help="paper (the default: fixed exp0 projection, only c learnable, "
+            "non-contrastive; it plans better on validation episodes) or anticollapse "
+            "(trainable projection + InfoNCE terms).",
         ),
     ] = None,
     val_seed: ValSeedOpt = None,

@@ -16,6 +16,9 @@ and a Euclidean run under one preset is a difference of geometry.
     learns only through the predictor's inputs s_t = exp₀(f_t) and its predictions, never
     through the targets.
 
+``paper`` is the default: on the demo world's validation episodes it plans better than
+``anticollapse`` in both geometries (docs/RESULTS.md).
+
 ``anticollapse`` — the project's variant (the defaults before the presets existed):
   * projection: LayerNorm → Linear → × α → exp₀, trainable, with an EMA target copy;
   * SFT and GRL add a predictive InfoNCE (each prediction must pick its own target among the

@@ -47,7 +47,8 @@ STAGE = "sft"
 class SFTConfig:
     """Settings of ``geoworld sft`` (recipe table ``[sft]``).
 
-    Objective: ``objective`` = "paper" (the paper's fixed exp₀ projection, non-contrastive) or
+    Objective: ``objective`` = "paper" (the default: the paper's fixed exp₀ projection,
+    non-contrastive; it planned better on validation episodes, docs/RESULTS.md) or
     "anticollapse" (trainable projection + InfoNCE terms); see ``training/objectives.py``.
     Model: ``geometry``, ``preset`` and the optional overrides ``curvature`` (initial c),
     ``learn_curvature``, ``ema_decay``, ``dropout`` (None keeps the preset's value).
@@ -67,7 +68,7 @@ class SFTConfig:
     disables it for its maps and distances, which stay float32).
     """
 
-    objective: ObjectiveName = "anticollapse"
+    objective: ObjectiveName = "paper"
     geometry: Literal["hyperbolic", "euclidean"] = "hyperbolic"
     preset: Literal["tiny", "small", "base", "paper"] = "small"
     curvature: float | None = None

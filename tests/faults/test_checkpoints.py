@@ -71,10 +71,20 @@ def test_integer_tensors_are_a_clear_error(good, dtype):
 def test_mixed_dtypes_are_a_clear_error(good):
     path, meta, tensors = good
     tensors = dict(tensors)
-    tensors["geometry.log_c"] = tensors["geometry.log_c"].to(torch.float64)
+    key = next(k for k in tensors if k.startswith("predictor.") and tensors[k].ndim == 2)
+    tensors[key] = tensors[key].to(torch.float64)  # one weight matrix of another dtype
     save_file(tensors, str(path), metadata=meta)
     with pytest.raises(GeoWorldError, match="dtypes"):
         load_world_model(path)
+
+
+def test_float64_curvature_beside_float32_weights_loads(good):
+    """The curvature's log c is held in float64 (exact float64 maps); that is not a mix."""
+    path, meta, tensors = good
+    tensors = dict(tensors)
+    tensors["geometry.log_c"] = tensors["geometry.log_c"].to(torch.float64)
+    save_file(tensors, str(path), metadata=meta)
+    assert load_world_model(path).geometry.log_c.dtype == torch.float64
 
 
 def test_deeply_nested_model_config(good):

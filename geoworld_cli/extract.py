@@ -138,6 +138,7 @@ class ExtractConfig:
         check(self.pixels_dim >= 1, "pixels_dim", self.pixels_dim, "an integer >= 1")
         check(self.pixels_size >= 1, "pixels_size", self.pixels_size, "an integer >= 1")
         self._check_bounds()
+        check_between(self.feature_window, "feature_window", 1, 600)
         if self.shard is not None:
             parse_shard(self.shard)
         if self.encoder == "precomputed":

@@ -380,8 +380,12 @@ def test_failures_are_rows_and_the_rest_goes_on(tmp_path, data_root):
     short = tmp_path / "short"
     short.mkdir()
     np.save(short / "vb.npy", np.ones((2, 8), np.float32))
-    run_extract(RunDir(tmp_path / "run2"), config(data_root, short))
-    fails = FeatureStore.open(tmp_path / "run2" / "extract").failed_videos
+    from geoworld_cli.extract import NothingExtracted
+
+    with pytest.raises(NothingExtracted, match="no video could be extracted"):
+        run_extract(RunDir(tmp_path / "run2"), config(data_root, short))  # every video failed
+    rows = pq.read_table(tmp_path / "run2" / "extract" / "failures.parquet").to_pylist()
+    fails = {r["video_id"]: r["reason"] for r in rows}
     assert "2 second(s) of features, fewer than the 3" in fails["vb"]
 
 

@@ -136,8 +136,11 @@ def test_paper_objective_refuses_contrastive_weights():
     with pytest.raises(ConfigError, match="objective"):
         SFTConfig(objective="contrastive").validate()
     assert SFTConfig(objective="paper").anti_collapse().predictive_weight == 0.0
-    assert SFTConfig().anti_collapse().instance_weight == 0.5  # anticollapse preset
-    assert SFTConfig(instance_weight=0.2).anti_collapse().instance_weight == 0.2
+    assert SFTConfig().anti_collapse().instance_weight == 0.0  # paper: the default
+    ac = SFTConfig(objective="anticollapse")
+    assert ac.anti_collapse().instance_weight == 0.5  # the anticollapse preset
+    custom = SFTConfig(objective="anticollapse", instance_weight=0.2)
+    assert custom.anti_collapse().instance_weight == 0.2
     with pytest.raises(ConfigError, match="objective 'paper'"):
         GRLConfig(objective="paper", instance_weight=0.1).validate()
 
@@ -180,7 +183,7 @@ def test_paper_grl_refines_the_predictor_only_and_logs_the_share(tmp_path, world
 
 def test_anticollapse_grl_updates_projection_and_logs_a_share_below_one(tmp_path, world_run):
     run = RunDir(tmp_path / "ac", source=RunDir(world_run, create=False))
-    _train(run, "sft", geometry="euclidean")
+    _train(run, "sft", geometry="euclidean", objective="anticollapse")
     _train(run, "grl")
     sft, grl = _tensors(run, "sft"), _tensors(run, "grl")
     assert not torch.equal(sft["projection.linear.weight"], grl["projection.linear.weight"])

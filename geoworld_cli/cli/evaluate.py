@@ -123,8 +123,6 @@ def evaluate(
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
 
-    paths = list(run) if run else [DEFAULT_RUN]
-    runs = [open_run(p, from_run, create=False) for p in paths]
     recipe = load_recipe(config)
     overrides = {
         "split": split,
@@ -143,6 +141,8 @@ def evaluate(
         source=str(config),
         section="evaluate",
     )
+    paths = list(run) if run else [DEFAULT_RUN]
+    runs = [open_run(p, from_run, create=False) for p in paths]  # after the config is valid
     result = run_evaluate(runs, cfg, force=force, out=out)
     if as_json:
         print_json(

@@ -127,8 +127,8 @@ def sweep(
     base = load_recipe(recipe)
     spec = spec_from(base, str(recipe or "sweep"), root, from_run, set_ or [], seeds, stage)
     n_jobs = jobs if jobs is not None else int(base.get("sweep", {}).get("jobs", 1))
-    if n_jobs < 1:
-        raise ConfigError(f"--jobs {n_jobs}: expected an integer >= 1")
+    if not 1 <= n_jobs <= 256:
+        raise ConfigError(f"--jobs {n_jobs}: expected an integer in [1, 256]")
     if spec.source is not None and not spec.source.is_dir():
         raise ConfigError(f"--from {spec.source}: no such run directory")
     points = spec.points()

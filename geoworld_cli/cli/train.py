@@ -138,7 +138,7 @@ ProgressOpt = Annotated[
     bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")
 ]
 TensorBoardOpt = Annotated[
-    bool,
+    bool | None,
     typer.Option(
         "--tensorboard",
         help="Also write TensorBoard event files of the logged scalars to RUN/<stage>/tensorboard "
@@ -281,7 +281,7 @@ def sft(
     amp: AmpOpt = None,
     nonfinite_retries: RetryOpt = None,
     progress: ProgressOpt = True,
-    tensorboard: TensorBoardOpt = False,
+    tensorboard: TensorBoardOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     objective: Annotated[
@@ -407,7 +407,7 @@ def grl(
     amp: AmpOpt = None,
     nonfinite_retries: RetryOpt = None,
     progress: ProgressOpt = True,
-    tensorboard: TensorBoardOpt = False,
+    tensorboard: TensorBoardOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     objective: Annotated[

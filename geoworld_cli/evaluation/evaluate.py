@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import check, check_between
+from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
@@ -55,7 +55,10 @@ class EvaluateConfig:
                 pair,
                 "pairs of two row selectors [A, B]",
             )
-        check(self.resamples >= 100, "resamples", self.resamples, "an integer >= 100")
+        check_between(self.resamples, "resamples", 100, 10_000_000)
+        check_seed(self.bootstrap_seed, "bootstrap_seed")
+        if self.batch_size is not None:
+            check_between(self.batch_size, "batch_size", 1, 10_000_000)
         if self.batch_size is not None:
             check(self.batch_size >= 1, "batch_size", self.batch_size, "a positive integer")
             check_between(self.batch_size, "batch_size", 1, 10**9)

@@ -157,6 +157,10 @@ def _tag(value: Any) -> str:
     return re.sub(r"[^A-Za-z0-9.+_]+", "_", text).strip("_") or "x"
 
 
+#: Most seeds per grid point (a typo such as --seeds 100000 would queue that many runs).
+MAX_SEEDS = 1000
+
+
 def spec_from(
     recipe: dict[str, Any],
     source_name: str,
@@ -193,6 +197,8 @@ def spec_from(
             raise ConfigError(f"{source_name} [[sweep.variants]] #{i + 1}: expected a table")
         variants.append({("name" if k == "name" else normalise_key(k)): x for k, x in v.items()})
     n = seeds if seeds is not None else table.get("seeds", 1)
+    if isinstance(n, int) and not 1 <= n <= MAX_SEEDS:
+        raise ConfigError(f"sweep: seeds = {n!r}; expected a count in [1, {MAX_SEEDS}]")
     seed_list = list(range(n)) if isinstance(n, int) else list(n)
     if not seed_list or not all(isinstance(s, int) and s >= 0 for s in seed_list):
         raise ConfigError(f"sweep: seeds = {n!r}; expected a count >= 1 or a list of seeds")

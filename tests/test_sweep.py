@@ -113,4 +113,6 @@ def test_lambda_sweep_two_seeds_gives_one_table_with_a_lambda_column(tmp_path, b
     # resume: a rerun skips every stage and prints the same table
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "sft.lam" in res.output and "GeoWorld SFT [sft.lam=0.25]" in res.output
+    assert "up to date" in res.output and "results.md" in res.output
+    md = (root / "eval" / "results.md").read_text()  # the terminal table wraps with the width
+    assert "sft.lam" in md and "GeoWorld SFT (paper) [sft.lam=0.25]" in md

@@ -124,6 +124,8 @@ def sweep(
         toml_text,
     )
 
+    if jobs is not None and not 1 <= jobs <= 256:
+        raise ConfigError(f"--jobs {jobs}: expected an integer in [1, 256]")
     base = load_recipe(recipe)
     spec = spec_from(base, str(recipe or "sweep"), root, from_run, set_ or [], seeds, stage)
     n_jobs = jobs if jobs is not None else int(base.get("sweep", {}).get("jobs", 1))

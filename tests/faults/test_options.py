@@ -90,6 +90,8 @@ def _base_args(cmd: tuple[str, ...], tmp: Path) -> list[str]:
         return ["extract", "--run", str(tmp / "run"), "--data-root", str(tmp / "data")]
     if cmd[0] == "demo":
         return ["demo", "--run", str(tmp / "run"), "--preset", "test"]
+    if cmd[0] == "sweep":
+        return ["sweep", "--root", str(tmp / "run")]
     return [*cmd, "--run", str(tmp / "run")]
 
 

@@ -24,6 +24,7 @@ numbers: 3 seeds at the larger budget, under an hour).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -121,23 +122,9 @@ PRESETS: dict[str, Budget] = {
         400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
     ),
-    "benchmark": Budget(
-        "demo",
-        "pixels",
-        (3, 4, 5, 6),
-        "tiny",
-        800,
-        500,
-        64,
-        200,
-        25,
-        5,
-        31,
-        400,
-        synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
-        seeds=3,
-    ),
 }
+#: The full numbers: the demo's budgets with 3 training seeds per geometry.
+PRESETS["benchmark"] = dataclasses.replace(PRESETS["demo"], seeds=3)
 
 
 @dataclass

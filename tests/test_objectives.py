@@ -214,3 +214,51 @@ def test_val_split_plans_the_held_out_training_videos_only(tmp_path, world_run):
     assert set(got["video_id"]) <= held and not retrieved_videos & held
     with pytest.raises(ConfigError, match="other held-out videos"):
         run_plan(run, PlanConfig(method="cem", horizons=[2], split="val", val_fraction=0.5))
+
+
+def test_corrupted_sequences_differ_from_the_truth_only_on_real_steps():
+    from geoworld_cli.training.sequence_contrast import corrupt_sequences
+
+    torch.manual_seed(0)
+    actions = torch.randint(0, 7, (50, 5))
+    mask = torch.arange(5)[None] < torch.randint(1, 6, (50, 1))
+    negs = corrupt_sequences(actions, mask, 8, 7)
+    assert negs.shape == (50, 8, 5) and int(negs.min()) >= 0 and int(negs.max()) < 7
+    changed = negs != actions[:, None]
+    assert (changed & mask[:, None]).any(-1).all()  # every negative differs on a real step
+    assert not (changed & ~mask[:, None]).any()  # padding untouched
+
+
+def test_sequence_contrast_prefers_the_sequence_that_reaches_the_goal():
+    """On a hand-built model whose rollout is s + one-hot(action), the loss is the softmax
+    cross-entropy of the negated final distances, computed independently here."""
+    from types import SimpleNamespace
+
+    from geoworld_cli.geometry import Euclidean
+    from geoworld_cli.training.sequence_contrast import sequence_contrast_loss
+
+    A, S = 4, 4
+    flat = Euclidean("l2")
+
+    def rollout(s1, seqs):
+        return s1[:, None] + torch.nn.functional.one_hot(seqs, S).double().cumsum(1)
+
+    model = SimpleNamespace(
+        config=SimpleNamespace(num_actions=A), rollout=rollout, energy=flat.dist
+    )
+    torch.manual_seed(1)
+    actions = torch.randint(0, A, (6, 3))
+    s1 = torch.zeros(6, S, dtype=torch.float64)
+    goal = rollout(s1, actions)[:, -1]
+    torch.manual_seed(2)
+    loss, acc = sequence_contrast_loss(model, s1, actions, goal, None, 5, 0.5)
+    torch.manual_seed(2)
+    from geoworld_cli.training.sequence_contrast import corrupt_sequences
+
+    negs = corrupt_sequences(actions, None, 5, A)
+    seqs = torch.cat([actions[:, None], negs], 1)
+    e = torch.stack([flat.dist(rollout(s1, seqs[:, j])[:, -1], goal) for j in range(6)], 1)
+    want = torch.nn.functional.cross_entropy(-e / 0.5, torch.zeros(6, dtype=torch.long))
+    torch.testing.assert_close(loss, want)
+    assert float(e[:, 0].abs().max()) == 0.0  # the truth reaches the goal exactly
+    assert float(acc) == pytest.approx(float(((-e).argmax(1) == 0).double().mean()))

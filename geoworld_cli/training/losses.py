@@ -244,21 +244,10 @@ def triangle_hinge(d: tuple[Tensor, Tensor, Tensor]) -> Tensor:
     return F.relu(d_ac - d_ab - d_bc)
 
 
-def grl_loss(
-    model,
-    s1: Tensor,
-    actions: Tensor,
-    targets: Tensor,
-    gamma: float,
-    beta: float,
-    triangle: Literal["slack", "hinge"] = "slack",
-    mask: Tensor | None = None,
-    reg: AntiCollapse | None = None,
-    features: Tensor | None = None,
-) -> tuple[Tensor, dict[str, float]]:
-    """L_GRL = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ + anti-collapse -> (loss (), logs)
-    (:func:`grl_terms`, summed)."""
-    terms = grl_terms(model, s1, actions, targets, gamma, beta, triangle, mask, reg, features)
+def grl_loss(model, *args, **kwargs) -> tuple[Tensor, dict[str, float]]:
+    """L_GRL = Σ_t γ^{t-1} d(ŝ_{t+1}, s̄_{t+1}) + β·L_Δ + anti-collapse -> (loss (), logs):
+    :func:`grl_terms` (same arguments), summed."""
+    terms = grl_terms(model, *args, **kwargs)
     return terms.total, terms.logs
 
 
@@ -310,13 +299,9 @@ def grl_terms(
         online, target_all = model.encode(features), model.encode_target(features)
     extra, logs = _anti_collapse(model, preds, targets, mask, online, target_all, reg)
     if negatives > 0 and negative_weight > 0:
-        from geoworld_cli.training.sequence_contrast import sequence_contrast_loss
+        from geoworld_cli.training.sequence_contrast import contrast_to_last_target
 
-        last = (m.sum(1) - 1).clamp_min(0)
-        goal = targets[torch.arange(targets.shape[0], device=targets.device), last]
-        l_seq, seq_acc = sequence_contrast_loss(
-            model, s1, actions, goal, mask, negatives, reg.temperature
-        )
+        l_seq, seq_acc = contrast_to_last_target(model, s1, actions, targets, mask, negatives, reg)
         extra = extra + negative_weight * l_seq
         logs.update(sequence_nce=float(l_seq.detach()), sequence_acc=float(seq_acc))
     logs.update(

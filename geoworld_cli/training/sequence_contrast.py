@@ -75,3 +75,14 @@ def sequence_contrast_loss(
     labels = torch.zeros(b, dtype=torch.long, device=logits.device)
     acc = (logits.detach().argmax(1) == 0).to(logits.dtype).mean()
     return F.cross_entropy(logits, labels), acc
+
+
+def contrast_to_last_target(
+    model, s1, actions, targets, mask, k: int, reg
+) -> tuple[Tensor, Tensor]:
+    """:func:`sequence_contrast_loss` with each episode's goal = its target after the last real
+    step. targets (B, T, S), mask (B, T) or None; ``reg.temperature`` is τ."""
+    b, t = actions.shape
+    last = (mask.sum(1) - 1).clamp_min(0) if mask is not None else torch.full((b,), t - 1)
+    goal = targets[torch.arange(b, device=targets.device), last.to(targets.device)]
+    return sequence_contrast_loss(model, s1, actions, goal, mask, k, reg.temperature)

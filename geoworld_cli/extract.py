@@ -850,23 +850,7 @@ def _decode_video(v: Video, part: int, cfg: ExtractConfig, spec, pipe: _Pipe, st
 
     from geoworld_cli.data.video import AnnotationPastEnd, VideoError, open_video, plan_observations
 
-    rec: dict[str, Any] = {
-        "video_id": v.video_id,
-        "task_id": v.task_id,
-        "split": v.split,
-        "path": str(v.path) if v.path is not None else None,
-        "status": "ok",
-        "reason": None,
-        "backend": None,
-        "frames": None,
-        "fps": None,
-        "duration": None,
-        "width": None,
-        "height": None,
-        "segments": len(v.segments),
-        "clips": 0,
-        "part": part,
-    }
+    rec = fs.video_record(v, v.path, part)
     if v.split is None:
         return {**rec, "status": "skipped", "reason": "not in the split (no split label)"}
     if v.path is None:

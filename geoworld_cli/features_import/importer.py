@@ -163,23 +163,7 @@ def _read(source, video: Video) -> VideoFeatures | FeatureFileError | None:
 def _video(v: Video, part: int, got, source, dim: int, window: int, pooling: str, coin: bool):
     """(record, plans, features) of one video; plans/features empty unless it is ok."""
     path = source.path_of(v.video_id)
-    rec: dict[str, Any] = {
-        "video_id": v.video_id,
-        "task_id": v.task_id,
-        "split": v.split,
-        "path": str(path) if path is not None else None,
-        "status": "ok",
-        "reason": None,
-        "backend": None,
-        "frames": None,
-        "fps": None,
-        "duration": None,
-        "width": None,
-        "height": None,
-        "segments": len(v.segments),
-        "clips": 0,
-        "part": part,
-    }
+    rec = fs.video_record(v, path, part)
     if v.split is None:
         return {**rec, "status": "skipped", "reason": "not in the split (no split label)"}, [], None
     if isinstance(got, FeatureFileError):

@@ -499,17 +499,9 @@ class MetricsLog:
 
     def records(self) -> list[dict[str, Any]]:
         """The complete, parseable lines (a line cut by a kill is dropped)."""
-        if not self.path.exists():
-            return []
-        out = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(rec, dict) and isinstance(rec.get("step"), int):
-                out.append(rec)
-        return out
+        from geoworld_cli.analysis.curves import read_metrics
+
+        return read_metrics(self.path) if self.path.exists() else []
 
     def truncate(self, step: int) -> None:
         """Keep only records with ``step <= step`` (atomic rewrite); 0 removes the file."""

@@ -80,7 +80,7 @@ def write_dataset(root: Path, videos: dict[str, float], steps: int, fps: int, si
 def decode_only(cfg) -> tuple[int, float]:
     """Decode the frames of every planned observation, as the extract does; (clips, seconds)."""
     from geoworld_cli.data.video import ObservationSpec, open_video, plan_observations
-    from geoworld_cli.extract import CHUNK_FRAMES, _chunks, plan_work
+    from geoworld_cli.extraction.stage import CHUNK_FRAMES, _chunks, plan_work
 
     work = plan_work(cfg)
     spec = ObservationSpec(cfg.obs, cfg.frames, cfg.window)
@@ -101,7 +101,7 @@ def decode_only(cfg) -> tuple[int, float]:
 
 
 def pipeline(cfg, run_dir: Path) -> tuple[int, float]:
-    from geoworld_cli.extract import run_extract
+    from geoworld_cli.extraction.stage import run_extract
     from geoworld_cli.run import RunDir
 
     t0 = time.perf_counter()
@@ -135,7 +135,8 @@ PEAK_SCRIPT = """
 import resource, sys
 sys.path.insert(0, {repo!r})
 from pathlib import Path
-from geoworld_cli.extract import ExtractConfig, run_extract
+from geoworld_cli.extraction.stage import run_extract
+from geoworld_cli.extraction.config import ExtractConfig
 from geoworld_cli.run import RunDir
 cfg = ExtractConfig(dataset="crosstask", data_root=Path({root!r}), encoder="pixels",
                     split="none", frames=8, window=3.0, backend={backend!r})
@@ -176,7 +177,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None, help="keep the videos here")
     args = ap.parse_args()
 
-    from geoworld_cli.extract import ExtractConfig
+    from geoworld_cli.extraction.config import ExtractConfig
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="geoworld-bench-"))
     t0 = time.perf_counter()

@@ -76,7 +76,8 @@ print(wall, total, sys.argv[1])
 CHILD_IMPORT = """
 import sys, time
 from pathlib import Path
-from geoworld_cli.extract import ExtractConfig, run_extract
+from geoworld_cli.extraction.stage import run_extract
+from geoworld_cli.extraction.config import ExtractConfig
 from geoworld_cli.run import RunDir
 root, run = Path(sys.argv[1]), Path(sys.argv[2])
 cfg = ExtractConfig(dataset="crosstask", data_root=root / "crosstask", split="none",

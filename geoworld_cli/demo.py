@@ -177,11 +177,14 @@ def run_demo(
     progress: bool = True,
 ) -> DemoResult:
     """Run (or resume) every stage of the demo under ``root``; ``force`` reruns them all."""
-    from geoworld_cli.analysis.landscape import LandscapeConfig, run_landscape
+    from geoworld_cli.analysis.config import LandscapeConfig
+    from geoworld_cli.analysis.landscape import run_landscape
     from geoworld_cli.data.synthetic import make_config, run_synth
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
-    from geoworld_cli.extract import ExtractConfig, run_extract
-    from geoworld_cli.planning.planner import PlanConfig, run_plan
+    from geoworld_cli.extraction.config import ExtractConfig
+    from geoworld_cli.extraction.stage import run_extract
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.planning.planner import run_plan
     from geoworld_cli.training.grl import GRLConfig, run_grl
     from geoworld_cli.training.sft import SFTConfig, run_sft
 

@@ -169,7 +169,8 @@ def main() -> None:
         "files": files,
     }
     if args.run is not None:
-        from geoworld_cli.extract import ExtractConfig, run_extract
+        from geoworld_cli.extraction.config import ExtractConfig
+        from geoworld_cli.extraction.stage import run_extract
         from geoworld_cli.run import RunDir
 
         cfg = ExtractConfig(

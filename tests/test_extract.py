@@ -21,7 +21,8 @@ from geoworld_cli.data.features import FeatureStore, MissingFeatures
 from geoworld_cli.data.video import PyAVReader, write_video
 from geoworld_cli.encoders.registry import get_encoder
 from geoworld_cli.errors import ConfigError
-from geoworld_cli.extract import KILL_ENV, ExtractConfig, plan_work, run_extract
+from geoworld_cli.extraction.config import ExtractConfig
+from geoworld_cli.extraction.stage import KILL_ENV, plan_work, run_extract
 from geoworld_cli.run import RunDir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -170,7 +171,7 @@ def test_extract_features_failures_and_store(tmp_path, data_root):
 
 def test_decode_error_mid_video_is_a_failure(tmp_path, data_root, monkeypatch):
     import geoworld_cli.data.video as video
-    import geoworld_cli.extract as extract
+    import geoworld_cli.extraction.stage as extract
 
     real_open = video.open_video
 
@@ -414,7 +415,7 @@ def test_config_validation(data_root):
 
 
 def test_parse_shard(monkeypatch):
-    from geoworld_cli.extract import parse_shard
+    from geoworld_cli.extraction.config import parse_shard
 
     assert parse_shard("0/1") == (0, 1) and parse_shard("3/4") == (3, 4)
     for bad in ("4/4", "1", "a/b", "-1/2", "0/0"):

@@ -20,7 +20,8 @@ from geoworld_cli.data.episodes import build_episodes
 from geoworld_cli.data.features import FeatureStore
 from geoworld_cli.data.types import Segment
 from geoworld_cli.errors import DataError
-from geoworld_cli.extract import ExtractConfig, run_extract
+from geoworld_cli.extraction.config import ExtractConfig
+from geoworld_cli.extraction.stage import run_extract
 from geoworld_cli.features_import.observations import plan_video, pool
 from geoworld_cli.features_import.readers import FeatureFileError, read_feature_file
 from geoworld_cli.features_import.safe_pickle import UnsafePickle, safe_loads
@@ -380,7 +381,7 @@ def test_failures_are_rows_and_the_rest_goes_on(tmp_path, data_root):
     short = tmp_path / "short"
     short.mkdir()
     np.save(short / "vb.npy", np.ones((2, 8), np.float32))
-    from geoworld_cli.extract import NothingExtracted
+    from geoworld_cli.extraction.stage import NothingExtracted
 
     with pytest.raises(NothingExtracted, match="no video could be extracted"):
         run_extract(RunDir(tmp_path / "run2"), config(data_root, short))  # every video failed

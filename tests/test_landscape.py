@@ -398,7 +398,8 @@ def _assert_same_weights(a, b):
 
 
 def test_landscape_stage(model_runs):
-    from geoworld_cli.analysis.landscape import LandscapeConfig, run_landscape
+    from geoworld_cli.analysis.config import LandscapeConfig
+    from geoworld_cli.analysis.landscape import run_landscape
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
     from geoworld_cli.models.checkpoint import load_world_model
 

@@ -32,7 +32,8 @@ def world_run(tmp_path_factory) -> Path:
     """A run whose extract holds pixels features of a small procedural world."""
     from geoworld_cli.data.synthetic.pipeline import run_synth
     from geoworld_cli.data.synthetic.presets import make_config
-    from geoworld_cli.extract import ExtractConfig, run_extract
+    from geoworld_cli.extraction.config import ExtractConfig
+    from geoworld_cli.extraction.stage import run_extract
 
     root = tmp_path_factory.mktemp("objectives")
     cfg = make_config(
@@ -195,7 +196,8 @@ def test_anticollapse_grl_updates_projection_and_logs_a_share_below_one(tmp_path
 def test_val_split_plans_the_held_out_training_videos_only(tmp_path, world_run):
     """plan --split val: episodes of exactly the videos SFT held out; retrieval searches the
     other training videos only; a checkpoint held out with other settings is refused."""
-    from geoworld_cli.planning.planner import PlanConfig, read_plans, run_plan
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.planning.planner import read_plans, run_plan
 
     run = RunDir(tmp_path / "val", source=RunDir(world_run, create=False))
     _train(run, "sft", val_fraction=0.3)

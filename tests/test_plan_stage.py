@@ -32,13 +32,8 @@ from geoworld_cli.data.synthetic.world import (
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.metrics import plan_metrics
-from geoworld_cli.planning.planner import (
-    PlanConfig,
-    _oracle_planner,
-    read_plans,
-    run_plan,
-    search_gap_report,
-)
+from geoworld_cli.planning.config import PlanConfig
+from geoworld_cli.planning.planner import _oracle_planner, read_plans, run_plan, search_gap_report
 from geoworld_cli.run import RunDir, execute_stage
 
 D = 16

@@ -36,6 +36,7 @@ from geoworld_cli.training.data import (
     video_windows,
 )
 from geoworld_cli.training.grl import GRLConfig, run_grl
+from geoworld_cli.training.settings import settings_from
 from geoworld_cli.training.sft import SFTConfig, run_sft
 
 REPO = Path(__file__).resolve().parents[1]
@@ -359,7 +360,7 @@ def test_sft_end_to_end_metrics_summary_and_skip(tmp_path, base_run):
     assert [r["step"] for r in train] == [2, 4, 6, 8, 10, 12]
     for key in ("lr", "loss", "tf", "rollout", "c", "grad_norm", "spread", "samples_per_s"):
         assert all(np.isfinite(r[key]) for r in train), key
-    settings = tr.settings_from(cfg)
+    settings = settings_from(cfg)
     assert [r["lr"] for r in train] == [settings.schedule.lr_at(r["step"] - 1) for r in train]
     # an epoch is ceil(train windows / batch) steps; validation after each and at the end
     n_train = json.loads((out / "summary.json").read_text())["data"]["train_windows"]
@@ -572,7 +573,7 @@ def test_paper_recipe_has_the_paper_numbers():
     recipe = load_recipe(REPO / "pipelines" / "paper.toml")
     sft = build_config(SFTConfig, recipe_section(recipe, "sft", "paper.toml"))
     grl = build_config(GRLConfig, recipe_section(recipe, "grl", "paper.toml"))
-    s, g = tr.settings_from(sft).schedule, tr.settings_from(grl).schedule
+    s, g = settings_from(sft).schedule, settings_from(grl).schedule
     assert (s.start_lr, s.lr, s.warmup_steps, s.constant_steps, s.decay_steps) == (
         7.5e-5, 4.25e-4, 4500, 85500, 4500
     )  # fmt: skip

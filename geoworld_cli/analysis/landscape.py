@@ -41,12 +41,12 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from geoworld_cli.config import check, check_between, check_seed
+from geoworld_cli.analysis.config import LandscapeConfig
 from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
 
@@ -358,60 +358,6 @@ def curvature_series(sft: Path | None, grl: Path | None) -> dict[str, Any]:
 
 STAGE_KEY = "landscape"
 OUT_DIR = "landscape"
-
-
-@dataclass
-class LandscapeConfig:
-    """Options of ``geoworld landscape``.
-
-    grid: points per axis of the (α, β) grid (odd keeps s on a grid point).
-    radius: half-width R of the grid in tangent-length units (geodesic length on the ball, L2
-        length for the flat model); None = 1.5 × the largest goal α coordinate of the
-        selected episodes, per model.
-    episodes: test episodes per model (all are in the JSON; the PNGs show the first).
-    horizon, convention, split: which episodes (``data/episodes.py``).
-    delta_subsets, delta_size, delta_base_points: Gromov δ protocol (K subsets of M points
-        drawn without replacement, δ at that many base points each; exact when equal to M).
-    checkpoint: "auto" (grl if the run has it, else sft), "sft" or "grl".
-    goal_projection: how goals and one-step targets are encoded, as in ``geoworld plan``:
-        "target" (the EMA projection) or "online"; start states always use the online one.
-    seed: episode order, subset draws, fallback u2 direction.
-    """
-
-    grid: int = 41
-    radius: float | None = None
-    episodes: int = 4
-    horizon: int = 3
-    convention: Literal["pdpp", "p3iv", "schema", "plain"] = "pdpp"
-    split: str = "test"
-    delta_subsets: int = 10
-    delta_size: int = 500
-    delta_base_points: int = 1
-    checkpoint: Literal["auto", "sft", "grl"] = "auto"
-    goal_projection: Literal["target", "online"] = "target"
-    seed: int = 0
-
-    def validate(self) -> None:
-        check(self.grid >= 3, "grid", self.grid, "an integer >= 3")
-        check(self.radius is None or self.radius > 0, "radius", self.radius, "a positive number")
-        check(self.episodes >= 1, "episodes", self.episodes, "an integer >= 1")
-        check(self.horizon >= 1, "horizon", self.horizon, "an integer >= 1")
-        check(self.delta_subsets >= 1, "delta_subsets", self.delta_subsets, "an integer >= 1")
-        check(self.delta_size >= 4, "delta_size", self.delta_size, "an integer >= 4")
-        check(
-            1 <= self.delta_base_points <= self.delta_size,
-            "delta_base_points",
-            self.delta_base_points,
-            f"an integer in [1, delta_size = {self.delta_size}]",
-        )
-        check_between(self.grid, "grid", 3, 1001)
-        if self.radius is not None:
-            check_between(self.radius, "radius", 0.0, 1e3)
-        check_between(self.episodes, "episodes", 1, 100_000)
-        check_between(self.horizon, "horizon", 1, 256)
-        check_between(self.delta_subsets, "delta_subsets", 1, 100_000)
-        check_between(self.delta_size, "delta_size", 4, 20_000)
-        check_seed(self.seed)
 
 
 @dataclass

@@ -112,7 +112,7 @@ def info(
     from geoworld_cli.data.loader import load_dataset
     from geoworld_cli.data.splits import apply_split
     from geoworld_cli.errors import ConfigError
-    from geoworld_cli.planning.planner import MAX_HORIZON
+    from geoworld_cli.planning.config import MAX_HORIZON
 
     horizons = horizon or list(DEFAULT_HORIZONS)
     bad = [h for h in horizons if not 1 <= h <= MAX_HORIZON]

@@ -203,7 +203,8 @@ def extract(
     --encoder precomputed the observations come from per-second feature files instead (PDPP's
     windows; CrossTask release, PDPP's S3D or generic files)."""
     from geoworld_cli.config import build_config, load_recipe, recipe_section
-    from geoworld_cli.extract import ExtractConfig, run_extract
+    from geoworld_cli.extraction.config import ExtractConfig
+    from geoworld_cli.extraction.stage import run_extract
 
     recipe = load_recipe(config)
     values = recipe_section(recipe, "extract", str(config) if config else "config")

@@ -112,7 +112,8 @@ def landscape(
     plotted too. Written into RUN/landscape/ of the first --run. A --from run is the source of
     every --run (e.g. their shared extract).
     """
-    from geoworld_cli.analysis.landscape import LandscapeConfig, run_landscape
+    from geoworld_cli.analysis.config import LandscapeConfig
+    from geoworld_cli.analysis.landscape import run_landscape
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.run import RunDir
 

@@ -187,7 +187,8 @@ def plan(
     plans for the same checkpoint and horizon exist.
     """
     from geoworld_cli.config import build_config, load_recipe, recipe_section
-    from geoworld_cli.planning.planner import PlanConfig, run_plan, search_gap_report
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.planning.planner import run_plan, search_gap_report
 
     recipe = load_recipe(config)
     source = str(config) if config else "config"

@@ -25,6 +25,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from geoworld_cli.device import resolve_device
+
 Mode = Literal["clip", "image"]
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -98,31 +100,6 @@ def as_clips(clips: torch.Tensor | np.ndarray) -> torch.Tensor:
 def frames_to_clip(frames: np.ndarray) -> torch.Tensor:
     """Decoded frames (T, H, W, 3) uint8 → one clip (1, T, 3, H, W) (a view, no copy)."""
     return torch.from_numpy(frames).permute(0, 3, 1, 2).unsqueeze(0)
-
-
-def resolve_device(device: str) -> torch.device:
-    """``auto`` → cuda if available, else mps, else cpu; otherwise a checked torch device."""
-    from geoworld_cli.errors import ConfigError
-
-    if device == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda")
-        if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise ConfigError(
-            f"invalid device = {device!r}: expected cpu, cuda, cuda:N, mps or auto"
-        ) from e
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} requested but CUDA is not available here")
-    if dev.type == "mps" and not (
-        getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
-    ):
-        raise ConfigError(f"device {device!r} requested but MPS is not available here")
-    return dev
 
 
 def resize_shorter_center_crop(x: torch.Tensor, resize_to: int, crop: int) -> torch.Tensor:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from geoworld_cli.errors import DataError, RunError
+from geoworld_cli.run.artifacts import MODEL_FILE
 from geoworld_cli.run.rundir import RunDir
 
 #: ``plan.<method>-<checkpoint>-T<h>``; method and checkpoint are lower-case words; a method
@@ -35,7 +36,6 @@ from geoworld_cli.run.rundir import RunDir
 PLAN_KEY = re.compile(r"^plan\.(?P<method>[a-z0-9_]+)-(?P<checkpoint>[a-z0-9_]+)-T(?P<h>\d+)$")
 
 #: The model file the sft and grl stages write (``training/trainer.py`` MODEL_FILE).
-MODEL_FILE = "model.safetensors"
 
 TASK_SUFFIX = "_task"
 PRIOR_SUFFIX = "_prior"

@@ -1,6 +1,6 @@
 """``geoworld extract --encoder precomputed``: import per-second features into the feature store.
 
-The extract stage (``geoworld_cli/extract.py``) plans the work as for any encoder (dataset,
+The extract stage (``geoworld_cli/extraction/``) plans the work as for any encoder (dataset,
 split, parts of ``part_videos`` videos, resume, shards); for ``precomputed`` it calls
 :func:`import_parts` instead of decoding and encoding video, and the parts, ``videos.parquet``,
 ``failures.parquet`` and ``dataset.parquet`` it writes are the same store, so sft / grl / plan

@@ -45,224 +45,23 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from geoworld_cli.config import check, check_between, check_seed
+from geoworld_cli.device import resolve_device
 from geoworld_cli.errors import ConfigError, DataError, RunError
+from geoworld_cli.planning.config import (
+    MODEL_METHODS,
+    PERFORMANCE_FIELDS,
+    PlanConfig,
+)
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
 from geoworld_cli.run import RunDir, atomic_path, atomic_write_json, execute_stage
-
-Method = Literal["cem", "random", "retrieval", "oracle", "exhaustive"]
-MODEL_METHODS = ("cem", "exhaustive")
-MODEL_FREE_METHODS = ("random", "retrieval", "oracle")
-METHODS = MODEL_METHODS + MODEL_FREE_METHODS
-MODEL_FILE = "model.safetensors"
-
-#: Fields that only change speed or memory, not the plans (kept out of the config hash).
-PERFORMANCE_FIELDS = ("max_batch", "device", "sharing", "episode_block")
-
-
-#: Longest plan accepted (the episode tables and every model are far shorter).
-MAX_HORIZON = 256
-
-
-@dataclass
-class PlanConfig:
-    """Options of ``geoworld plan``.
-
-    method: planner; checkpoint: "sft" / "grl" for cem and exhaustive (default "sft"), "none"
-    (the default) for the model-free baselines. horizons: plan lengths T. samples / elites /
-    iterations / smoothing / alpha: categorical CEM (``cem.py``). restrict_to_task: candidates
-    = the episode's task actions. split: which episodes are planned. seed: run seed.
-    max_batch: most sequences rolled out at once. convention: episode convention
-    (``data/episodes.py``). device: torch device of the model. sharing: prefix sharing of
-    rollouts ("tree", "dedup", "none"). retrieval_metric: "cosine" or "l2".
-    exhaustive_limit: largest V^T searched exhaustively. oracle_max_states: largest BFS layer.
-    goal_projection: "target" (EMA) or "online". precision: "float32", or "bfloat16" autocast
-    for CEM's search rollouts (energies written are float32). episode_block: episodes planned
-    per call. tag: a suffix of the stage names, so that variants of one method (e.g. several
-    prior weights) are separate stages (and rows of ``evaluate``). prior_weight: weight of the
-    train-split step-transition prior in the CEM score
-    (0 = off, the energy alone); prior_smoothing: its Laplace pseudo-count; prior_start: its
-    start distribution, "window" (step marginal) or "video" (first steps), see ``prior.py``.
-    """
-
-    method: Method = "cem"
-    checkpoint: Literal["sft", "grl", "none"] | None = None
-    horizons: list[int] = field(default_factory=lambda: [3])
-    samples: int = 800
-    elites: int = 80
-    iterations: int = 10
-    smoothing: float = 0.1
-    alpha: float = 0.0
-    restrict_to_task: bool = False
-    split: str = "test"
-    seed: int = 0
-    val_fraction: float = 0.1
-    val_seed: int = 0
-    max_batch: int = 4096
-    convention: Literal["pdpp", "p3iv", "schema", "plain"] = "pdpp"
-    device: str = "cpu"
-    sharing: Literal["tree", "dedup", "none"] = "tree"
-    retrieval_metric: Literal["cosine", "l2"] = "cosine"
-    exhaustive_limit: int = 2_000_000
-    oracle_max_states: int = 2_000_000
-    goal_projection: Literal["target", "online"] = "target"
-    precision: Literal["float32", "bfloat16"] = "float32"
-    episode_block: int = 64
-    prior_weight: float = 0.0
-    prior_smoothing: float = 1.0
-    prior_start: Literal["window", "video"] = "window"
-    tag: str = ""
-
-    def __post_init__(self) -> None:
-        if self.checkpoint is None:
-            self.checkpoint = "sft" if self.method in MODEL_METHODS else "none"
-
-    def validate(self) -> None:
-        check(self.method in METHODS, "method", self.method, "one of " + ", ".join(METHODS))
-        if self.method in MODEL_METHODS:
-            check(
-                self.checkpoint in ("sft", "grl"),
-                "checkpoint",
-                self.checkpoint,
-                f"'sft' or 'grl' (method {self.method} searches a trained world model)",
-            )
-        else:
-            check(
-                self.checkpoint == "none",
-                "checkpoint",
-                self.checkpoint,
-                f"'none' (method {self.method} uses no world model; drop --checkpoint)",
-            )
-        check(len(self.horizons) >= 1, "horizons", self.horizons, "at least one horizon")
-        for h in self.horizons:
-            check(isinstance(h, int) and h >= 1, "horizon", h, "an integer >= 1")
-        check(
-            len(set(self.horizons)) == len(self.horizons),
-            "horizons",
-            self.horizons,
-            "distinct horizons",
-        )
-        check(self.samples >= 2, "samples", self.samples, "an integer >= 2")
-        check(
-            1 <= self.elites <= self.samples,
-            "elites",
-            self.elites,
-            f"an integer in [1, samples = {self.samples}]",
-        )
-        check(self.iterations >= 1, "iterations", self.iterations, "an integer >= 1")
-        check(self.smoothing >= 0, "smoothing", self.smoothing, "a number >= 0")
-        check(0 <= self.alpha < 1, "alpha", self.alpha, "a number in [0, 1)")
-        check(self.max_batch >= 1, "max_batch", self.max_batch, "an integer >= 1")
-        check(self.exhaustive_limit >= 1, "exhaustive_limit", self.exhaustive_limit, ">= 1")
-        check(self.oracle_max_states >= 1, "oracle_max_states", self.oracle_max_states, ">= 1")
-        check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
-        check(bool(self.split), "split", self.split, "a split label such as 'test'")
-        check(
-            all(ch.isascii() and (ch.isalnum() or ch == "_") for ch in self.tag),
-            "tag",
-            self.tag,
-            "letters, digits and '_' (it becomes part of the stage name)",
-        )
-        check(
-            0 < self.val_fraction < 1,
-            "val_fraction",
-            self.val_fraction,
-            "a number in (0, 1) (the training stages' --val-fraction)",
-        )
-        check(
-            math.isfinite(self.prior_weight) and self.prior_weight >= 0,
-            "prior_weight",
-            self.prior_weight,
-            "a finite number >= 0 (0 = no step prior)",
-        )
-        if self.prior_weight > 0:
-            check(
-                self.method == "cem",
-                "prior_weight",
-                self.prior_weight,
-                f"0 for method {self.method} (the step prior only enters CEM's score)",
-            )
-        check(
-            math.isfinite(self.prior_smoothing) and self.prior_smoothing >= 0,
-            "prior_smoothing",
-            self.prior_smoothing,
-            "a finite number >= 0",
-        )
-        check(
-            self.prior_start in ("window", "video"),
-            "prior_start",
-            self.prior_start,
-            "'window' or 'video'",
-        )
-        self._check_bounds()
-
-    def _check_bounds(self) -> None:
-        """Upper bounds of the options that size memory or time, and the seed range."""
-        for h in self.horizons:
-            check_between(h, "horizon", 1, MAX_HORIZON)
-        check_between(self.samples, "samples", 2, 1_000_000)
-        check_between(self.iterations, "iterations", 1, 100_000)
-        check_between(self.smoothing, "smoothing", 0.0, 1e6)
-        check_between(self.max_batch, "max_batch", 1, 10_000_000)
-        check_between(self.exhaustive_limit, "exhaustive_limit", 1, 10**10)
-        check_between(self.oracle_max_states, "oracle_max_states", 1, 10**10)
-        check_between(self.episode_block, "episode_block", 1, 1_000_000)
-        check_between(self.prior_weight, "prior_weight", 0.0, 1e6)
-        check_between(self.prior_smoothing, "prior_smoothing", 0.0, 1e6)
-        check_seed(self.seed)
-        check_seed(self.val_seed, "val_seed")
-
-    @property
-    def uses_prior(self) -> bool:
-        return self.method == "cem" and self.prior_weight > 0
-
-    @property
-    def label(self) -> str:
-        """The method as it appears in stage keys: ``cem``, ``cem_task`` (task restriction),
-        ``cem_prior`` (step prior) or ``cem_task_prior`` (both; always in this order)."""
-        return (
-            self.method
-            + ("_task" if self.restrict_to_task else "")
-            + ("_prior" if self.uses_prior else "")
-        )
-
-    def stage_name(self, horizon: int) -> str:
-        """``<label>-<checkpoint>-T<h>``, then ``-<split>`` for splits other than test (so
-        validation and test plans of one run are separate stages) and ``-<tag>`` if given."""
-        parts = [self.label, str(self.checkpoint), f"T{horizon}"]
-        parts += [self.split] if self.split != "test" else []
-        parts += [self.tag] if self.tag else []
-        return "-".join(parts)
-
-    def stage_key(self, horizon: int) -> str:
-        return f"plan.{self.stage_name(horizon)}"
-
-    def stage_config(self, horizon: int) -> dict[str, Any]:
-        """The values that determine the plans of one horizon (what the stage hashes)."""
-        keep = {"method", "checkpoint", "restrict_to_task", "split", "seed", "convention"}
-        if self.split == "val":  # without it the config (and its hash) is as before
-            keep |= {"val_fraction", "val_seed"}
-        if self.method == "cem":
-            keep |= {"samples", "elites", "iterations", "smoothing", "alpha", "goal_projection"}
-            keep |= {"precision"}
-            if self.uses_prior:  # without a prior the config (and its hash) is as before
-                keep |= {"prior_weight", "prior_smoothing", "prior_start"}
-        elif self.method == "exhaustive":
-            keep |= {"exhaustive_limit", "goal_projection"}
-        elif self.method == "retrieval":
-            keep |= {"retrieval_metric"}
-        elif self.method == "oracle":
-            keep |= {"oracle_max_states"}
-        values = {k: getattr(self, k) for k in sorted(keep)}
-        values["horizon"] = horizon
-        return values
+from geoworld_cli.run.artifacts import MODEL_FILE
 
 
 @dataclass
@@ -298,16 +97,6 @@ def checkpoint_path(run: RunDir, checkpoint: str) -> Path:
             f"{path}: the {checkpoint} checkpoint is missing; rerun `geoworld {checkpoint} --force`"
         )
     return path
-
-
-def resolve_device(name: str) -> torch.device:
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise ConfigError(f"invalid device = {name!r}: expected e.g. 'cpu' or 'cuda:0'") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"invalid device = {name!r}: CUDA is not available on this machine")
-    return dev
 
 
 def load_model(path: Path, device: torch.device):

@@ -42,7 +42,7 @@ def stage_fields(stage: str) -> set[str]:
     elif stage == "grl":
         from geoworld_cli.training.grl import GRLConfig as cls
     elif stage == "plan":
-        from geoworld_cli.planning.planner import PlanConfig as cls
+        from geoworld_cli.planning.config import PlanConfig as cls
     else:
         raise ConfigError(f"sweep: stage {stage!r} is not sweepable; expected sft, grl or plan")
     return {f.name for f in dataclasses.fields(cls)}

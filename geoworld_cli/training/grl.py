@@ -27,6 +27,7 @@ from geoworld_cli.training.objectives import (
     check_objective,
     freeze_for_grl,
 )
+from geoworld_cli.training.settings import settings_from, validate_common
 from geoworld_cli.training.trainer import (
     MODEL_FILE,
     DistContext,
@@ -36,8 +37,6 @@ from geoworld_cli.training.trainer import (
     resume_key,
     run_stage_on_ranks,
     schedule_dict,
-    settings_from,
-    validate_common,
     write_summary,
 )
 

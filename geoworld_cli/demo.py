@@ -179,7 +179,6 @@ def run_demo(
     """Run (or resume) every stage of the demo under ``root``; ``force`` reruns them all."""
     from geoworld_cli.analysis.config import LandscapeConfig
     from geoworld_cli.analysis.landscape import run_landscape
-    from geoworld_cli.data.synthetic import make_config, run_synth
     from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
     from geoworld_cli.extraction.config import ExtractConfig
     from geoworld_cli.extraction.stage import run_extract
@@ -187,6 +186,7 @@ def run_demo(
     from geoworld_cli.planning.planner import run_plan
     from geoworld_cli.training.grl import GRLConfig, run_grl
     from geoworld_cli.training.sft import SFTConfig, run_sft
+    from geoworld_cli.world import make_config, run_synth
 
     cfg.validate()
     budget = PRESETS[cfg.preset]

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from geoworld_cli.data.episodes import build_episodes
-from geoworld_cli.data.synthetic.world import EMPTY_SLOT, World, initial_state, state_to_json
 from geoworld_cli.data.types import Episode, ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, DataError
 from geoworld_cli.planning.baselines import (
@@ -23,6 +22,7 @@ from geoworld_cli.planning.baselines import (
     retrieval_keys,
 )
 from geoworld_cli.planning.types import task_mask
+from geoworld_cli.world.world import EMPTY_SLOT, World, initial_state, state_to_json
 
 
 def episode(i: int, horizon: int, task: str = "t0", actions=None) -> Episode:

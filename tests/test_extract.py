@@ -460,8 +460,8 @@ def test_cli_json_and_human_output(tmp_path, data_root):
 # ------------------------------------------------------------------ with `geoworld synth`
 @pytest.fixture(scope="module", params=["crosstask", "coin"])
 def synth_root(request, tmp_path_factory) -> Path:
-    from geoworld_cli.data.synthetic.pipeline import run_synth
-    from geoworld_cli.data.synthetic.presets import make_config
+    from geoworld_cli.world.pipeline import run_synth
+    from geoworld_cli.world.presets import make_config
 
     out = tmp_path_factory.mktemp("synth") / request.param
     cfg = make_config(

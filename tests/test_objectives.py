@@ -30,10 +30,10 @@ def one_thread():
 @pytest.fixture(scope="module")
 def world_run(tmp_path_factory) -> Path:
     """A run whose extract holds pixels features of a small procedural world."""
-    from geoworld_cli.data.synthetic.pipeline import run_synth
-    from geoworld_cli.data.synthetic.presets import make_config
     from geoworld_cli.extraction.config import ExtractConfig
     from geoworld_cli.extraction.stage import run_extract
+    from geoworld_cli.world.pipeline import run_synth
+    from geoworld_cli.world.presets import make_config
 
     root = tmp_path_factory.mktemp("objectives")
     cfg = make_config(

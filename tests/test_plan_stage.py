@@ -21,7 +21,13 @@ from geoworld_cli.cli.app import app
 from geoworld_cli.config import build_config
 from geoworld_cli.data import features as fs
 from geoworld_cli.data.episodes import build_episodes
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
+from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.evaluation.metrics import plan_metrics
+from geoworld_cli.planning.config import PlanConfig
+from geoworld_cli.planning.planner import _oracle_planner, read_plans, run_plan, search_gap_report
+from geoworld_cli.run import RunDir, execute_stage
+from geoworld_cli.world.world import (
     EMPTY_SLOT,
     STATES_FORMAT,
     WORLD_FORMAT,
@@ -29,12 +35,6 @@ from geoworld_cli.data.synthetic.world import (
     initial_state,
     state_to_json,
 )
-from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
-from geoworld_cli.errors import ConfigError, RunError
-from geoworld_cli.evaluation.metrics import plan_metrics
-from geoworld_cli.planning.config import PlanConfig
-from geoworld_cli.planning.planner import _oracle_planner, read_plans, run_plan, search_gap_report
-from geoworld_cli.run import RunDir, execute_stage
 
 D = 16
 MODEL = "model.safetensors"

@@ -13,14 +13,14 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from geoworld_cli.data.synthetic.pipeline import run_synth
-from geoworld_cli.data.synthetic.presets import make_config
-from geoworld_cli.data.synthetic.procedural import plan_procedural
-from geoworld_cli.data.synthetic.render import BASE_PALETTE, make_geometry
-from geoworld_cli.data.synthetic.stand_in import assign_glyphs
-from geoworld_cli.data.synthetic.world import COVERED, World, is_shape
-from geoworld_cli.data.synthetic.writer import ceil_time
 from geoworld_cli.errors import ConfigError
+from geoworld_cli.world.pipeline import run_synth
+from geoworld_cli.world.presets import make_config
+from geoworld_cli.world.procedural import plan_procedural
+from geoworld_cli.world.render import BASE_PALETTE, make_geometry
+from geoworld_cli.world.stand_in import assign_glyphs
+from geoworld_cli.world.world import COVERED, World, is_shape
+from geoworld_cli.world.writer import ceil_time
 
 SMALL = {"preset": "test", "tasks": 2, "videos_per_task": 3}
 

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geoworld_cli.data.synthetic.difficulty import difficulty_report, valid_plans
-from geoworld_cli.data.synthetic.grammar import build_catalog, generate_tasks
-from geoworld_cli.data.synthetic.presets import DIFFICULTIES, make_config
-from geoworld_cli.data.synthetic.procedural import plan_procedural
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.world.difficulty import difficulty_report, valid_plans
+from geoworld_cli.world.grammar import build_catalog, generate_tasks
+from geoworld_cli.world.presets import DIFFICULTIES, make_config
+from geoworld_cli.world.procedural import plan_procedural
+from geoworld_cli.world.world import (
     COVERED,
     REST,
     Effect,
@@ -23,7 +23,7 @@ from geoworld_cli.data.synthetic.world import (
     initial_state,
     slot_grid,
 )
-from geoworld_cli.data.synthetic.writer import states_document
+from geoworld_cli.world.writer import states_document
 
 
 def _world(plan) -> World:

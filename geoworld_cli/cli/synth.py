@@ -137,8 +137,8 @@ def synth(
     the true transition function (world.json). Rerunning the same command resumes or does
     nothing; another config into a non-empty folder needs --force."""
     from geoworld_cli.config import load_recipe, recipe_section
-    from geoworld_cli.data.synthetic.pipeline import run_synth
-    from geoworld_cli.data.synthetic.presets import make_config
+    from geoworld_cli.world.pipeline import run_synth
+    from geoworld_cli.world.presets import make_config
 
     recipe = load_recipe(config)
     values = recipe_section(recipe, "synth", str(config)) if config else {}

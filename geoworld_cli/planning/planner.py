@@ -214,8 +214,8 @@ def run_plan(
     if cfg.method in MODEL_METHODS:
         inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
     if cfg.method == "oracle":  # the true world is an input too
-        from geoworld_cli.data.synthetic.world import STATES_FILE, WORLD_FILE
         from geoworld_cli.data.table import load_dataset_table
+        from geoworld_cli.world.world import STATES_FILE, WORLD_FILE
 
         folder = world_folder(load_dataset_table(extract_dir / "dataset.parquet"))
         inputs["world"] = folder / WORLD_FILE
@@ -335,8 +335,8 @@ def world_folder(ds) -> Path:
 
 
 def _oracle_planner(cfg: PlanConfig, ds, num_actions: int):
-    from geoworld_cli.data.synthetic.world import WORLD_FILE, World
     from geoworld_cli.planning.baselines import OraclePlanner
+    from geoworld_cli.world.world import WORLD_FILE, World
 
     folder = world_folder(ds)
     if ds.name != "synthetic":

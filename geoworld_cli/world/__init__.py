@@ -9,10 +9,10 @@ renderer), ``encode`` (H.264 MP4), ``procedural`` / ``stand_in`` (dataset plans)
 retrieval).
 """
 
-from geoworld_cli.data.synthetic.difficulty import difficulty_report
-from geoworld_cli.data.synthetic.pipeline import SynthResult, run_synth
-from geoworld_cli.data.synthetic.presets import PRESETS, SynthConfig, make_config
-from geoworld_cli.data.synthetic.world import World
+from geoworld_cli.world.difficulty import difficulty_report
+from geoworld_cli.world.pipeline import SynthResult, run_synth
+from geoworld_cli.world.presets import PRESETS, SynthConfig, make_config
+from geoworld_cli.world.world import World
 
 __all__ = [
     "PRESETS",

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoworld_cli.data.synthetic.world import State, World
+from geoworld_cli.world.world import State, World
 
 
 @dataclass(frozen=True)

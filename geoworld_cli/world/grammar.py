@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geoworld_cli.data.synthetic.presets import DifficultyParams
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.world.presets import DifficultyParams
+from geoworld_cli.world.world import (
     COLOURS,
     EMPTY,
     REST,

@@ -29,11 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from geoworld_cli import __version__
-from geoworld_cli.data.synthetic.encode import write_mp4
-from geoworld_cli.data.synthetic.presets import DIFFICULTIES, NON_CONTENT_KEYS, SynthConfig
-from geoworld_cli.data.synthetic.render import make_geometry, make_look, render_video
-from geoworld_cli.data.synthetic.workers import ParentWatch
-from geoworld_cli.data.synthetic.writer import (
+from geoworld_cli.errors import ConfigError, RunBusyError
+from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+from geoworld_cli.world.encode import write_mp4
+from geoworld_cli.world.presets import DIFFICULTIES, NON_CONTENT_KEYS, SynthConfig
+from geoworld_cli.world.render import make_geometry, make_look, render_video
+from geoworld_cli.world.workers import ParentWatch
+from geoworld_cli.world.writer import (
     DatasetPlan,
     RenderJob,
     json_bytes,
@@ -41,8 +43,6 @@ from geoworld_cli.data.synthetic.writer import (
     write_files,
     write_if_changed,
 )
-from geoworld_cli.errors import ConfigError, RunBusyError
-from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 
 MANIFEST = "synth.json"
 MANIFEST_FORMAT = "geoworld-synth/1"
@@ -248,10 +248,10 @@ def _render_all(jobs: list[RenderJob], workers: int, progress: Progress | None) 
 
 def make_plan(cfg: SynthConfig) -> DatasetPlan:
     if cfg.from_annotations is not None:
-        from geoworld_cli.data.synthetic.stand_in import plan_stand_in
+        from geoworld_cli.world.stand_in import plan_stand_in
 
         return plan_stand_in(cfg)
-    from geoworld_cli.data.synthetic.procedural import plan_procedural
+    from geoworld_cli.world.procedural import plan_procedural
 
     return plan_procedural(cfg)
 

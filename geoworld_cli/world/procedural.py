@@ -1,7 +1,7 @@
 """Plan a procedural dataset: world, task grammars, per-video sequences, timelines, splits.
 
 Everything here is cheap and deterministic for a seed; rendering happens later from the
-:class:`~geoworld_cli.data.synthetic.writer.RenderJob` list. Random streams are independent
+:class:`~geoworld_cli.world.writer.RenderJob` list. Random streams are independent
 ``SeedSequence([seed, stream, ...])`` children, so changing e.g. the number of videos of a
 task does not change the grammar, and a video's pixels depend only on its own job.
 """
@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from geoworld_cli import __version__
-from geoworld_cli.data.synthetic.grammar import (
+from geoworld_cli.errors import ConfigError
+from geoworld_cli.run.fingerprint import to_jsonable
+from geoworld_cli.world.grammar import (
     TEMPLATES,
     Catalog,
     TaskGrammar,
@@ -22,9 +24,9 @@ from geoworld_cli.data.synthetic.grammar import (
     generate_tasks,
     vary_initial,
 )
-from geoworld_cli.data.synthetic.presets import SynthConfig
-from geoworld_cli.data.synthetic.render import Span, Timeline, schedule
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.world.presets import SynthConfig
+from geoworld_cli.world.render import Span, Timeline, schedule
+from geoworld_cli.world.world import (
     COLOURS,
     FIELDS,
     KINDS,
@@ -36,7 +38,7 @@ from geoworld_cli.data.synthetic.world import (
     slot_grid,
     state_to_json,
 )
-from geoworld_cli.data.synthetic.writer import (
+from geoworld_cli.world.writer import (
     DatasetPlan,
     RenderJob,
     TaskInfo,
@@ -45,8 +47,6 @@ from geoworld_cli.data.synthetic.writer import (
     coin_class_name,
     round_time,
 )
-from geoworld_cli.errors import ConfigError
-from geoworld_cli.run.fingerprint import to_jsonable
 
 WORLD_STREAM, SAMPLE_STREAM, RENDER_STREAM, SPLIT_STREAM = 0, 1, 2, 3
 TASK_ID_BASE = 10001

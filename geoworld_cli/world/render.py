@@ -12,7 +12,7 @@ What is drawn (scene coordinates; the camera shakes over a larger background):
 - a per-video background (muted random colour, vertical gradient, smooth texture) with a mat
   under every slot;
 - the state of every slot: a shape (circle/square/triangle/diamond) in one of
-  :data:`~geoworld_cli.data.synthetic.world.COLOURS`, outline (tinted inside) or solid, lifted
+  :data:`~geoworld_cli.world.world.COLOURS`, outline (tinted inside) or solid, lifted
   (shifted up, with a shadow) or down; a covered slot is a lid;
 - step motion: place grows the object, paint sweeps the new colour across it, fill rises from
   the bottom, lift/lower slide it, move carries it along an arc, remove shrinks it, cover
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoworld_cli.data.synthetic.presets import DifficultyParams
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.world.presets import DifficultyParams
+from geoworld_cli.world.world import (
     COLOURS,
     COVERED,
     EMPTY,

@@ -32,8 +32,10 @@ from typing import Any
 
 from geoworld_cli import __version__
 from geoworld_cli.data.ids import check_id
-from geoworld_cli.data.synthetic.presets import SynthConfig
-from geoworld_cli.data.synthetic.procedural import (
+from geoworld_cli.data.types import ProcedureDataset, Segment
+from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.world.presets import SynthConfig
+from geoworld_cli.world.procedural import (
     EFFECTS,
     PRECONDITIONS,
     RENDER_STREAM,
@@ -41,8 +43,8 @@ from geoworld_cli.data.synthetic.procedural import (
     rng_for,
     state_space,
 )
-from geoworld_cli.data.synthetic.render import Span, Timeline
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.world.render import Span, Timeline
+from geoworld_cli.world.world import (
     COLOURS,
     EMPTY_SLOT,
     SHAPES,
@@ -53,7 +55,7 @@ from geoworld_cli.data.synthetic.world import (
     initial_state,
     state_to_json,
 )
-from geoworld_cli.data.synthetic.writer import (
+from geoworld_cli.world.writer import (
     DatasetPlan,
     RenderJob,
     TaskInfo,
@@ -63,8 +65,6 @@ from geoworld_cli.data.synthetic.writer import (
     json_bytes,
     round_time,
 )
-from geoworld_cli.data.types import ProcedureDataset, Segment
-from geoworld_cli.errors import ConfigError, DataError
 
 GLYPH_STREAM, SCENE_STREAM = 10, 11
 TAIL_SECONDS = 1.0  # CrossTask gives no duration: the video ends this long after the last step

@@ -35,15 +35,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from geoworld_cli.data.synthetic.render import Timeline
-from geoworld_cli.data.synthetic.world import (
+from geoworld_cli.run.atomic import atomic_write_bytes
+from geoworld_cli.world.render import Timeline
+from geoworld_cli.world.world import (
     STATES_FILE,
     STATES_FORMAT,
     WORLD_FILE,
     State,
     state_to_json,
 )
-from geoworld_cli.run.atomic import atomic_write_bytes
 
 SUBSET = {"train": "training", "test": "testing"}
 
@@ -291,5 +291,5 @@ def readme(plan: DatasetPlan) -> str:
         "every video, with the video's action ids in annotation order.\n"
         "- `synth.json`: the configuration that wrote this folder (rerunning the same command "
         "resumes or does nothing).\n\n"
-        "Load the oracle with `geoworld_cli.data.synthetic.World.load(<this folder>)`.\n"
+        "Load the oracle with `geoworld_cli.world.World.load(<this folder>)`.\n"
     )

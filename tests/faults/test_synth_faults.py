@@ -81,7 +81,7 @@ def test_path_like_crosstask_ids_are_refused(probe, tmp_path: Path, where: str, 
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory) -> Path:
-    from geoworld_cli.data.synthetic import make_config, run_synth
+    from geoworld_cli.world import make_config, run_synth
 
     out = tmp_path_factory.mktemp("synthetic") / "data"
     run_synth(make_config(overrides={"out": out, "preset": "test", "layout": "coin"}))
@@ -191,7 +191,7 @@ def test_force_replaces_only_what_synth_wrote(probe, tmp_path: Path):
 
 
 def test_two_synth_runs_into_one_folder_are_locked(probe, tmp_path: Path):
-    from geoworld_cli.data.synthetic.pipeline import output_lock
+    from geoworld_cli.world.pipeline import output_lock
 
     out_dir = tmp_path / "data"
     out_dir.mkdir()

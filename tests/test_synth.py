@@ -4,6 +4,7 @@ stand-in videos for the real annotations."""
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -61,6 +62,35 @@ def crosstask_ds(tmp_path_factory):
 def coin_ds(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "coin"
     return out, _synth(out, preset="test", layout="coin")
+
+
+def _world_fingerprint(root: Path) -> str:
+    """sha256 (16 hex) of what defines a generated world: annotations, splits, states, the true
+    world (without ``generator``: package version and config) and the video ids they name.
+    Left out: the MP4 bytes (encoder build), README.md (prose) and synth.json (run manifest)."""
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if not p.is_file() or p.suffix == ".mp4" or rel in ("README.md", "synth.json"):
+            continue
+        data = p.read_bytes()
+        if rel == "world.json":
+            doc = json.loads(data)
+            doc.pop("generator")
+            data = json.dumps(doc, sort_keys=True).encode()
+        h.update(rel.encode() + b"\0" + data + b"\0")
+    return h.hexdigest()[:16]
+
+
+# Computed before the generator moved from geoworld_cli/data/synthetic/ to geoworld_cli/world/
+# and its long modules were split (issue 11): moving code must not change a generated world.
+PINNED_WORLDS = {"crosstask": "9840999ba9fb56c0", "coin": "2b3824f2611e8f30"}
+
+
+@pytest.mark.parametrize("layout", ["crosstask", "coin"])
+def test_the_test_preset_world_is_pinned(layout, crosstask_ds, coin_ds):
+    out, _ = crosstask_ds if layout == "crosstask" else coin_ds
+    assert _world_fingerprint(out) == PINNED_WORLDS[layout]
 
 
 # ------------------------------------------------------------------------------- videos

@@ -18,7 +18,7 @@ from geoworld_cli.errors import ConfigError
 from geoworld_cli.world.pipeline import run_synth
 from geoworld_cli.world.presets import make_config
 from geoworld_cli.world.procedural import plan_procedural
-from geoworld_cli.world.render import BASE_PALETTE, make_geometry
+from geoworld_cli.world.scene import BASE_PALETTE, make_geometry
 from geoworld_cli.world.stand_in import assign_glyphs
 from geoworld_cli.world.world import COVERED, World, is_shape
 from geoworld_cli.world.writer import ceil_time

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geoworld_cli.world.catalog import build_catalog
 from geoworld_cli.world.difficulty import difficulty_report, valid_plans
-from geoworld_cli.world.grammar import build_catalog, generate_tasks
 from geoworld_cli.world.presets import DIFFICULTIES, make_config
 from geoworld_cli.world.procedural import plan_procedural
+from geoworld_cli.world.tasks import generate_tasks
 from geoworld_cli.world.world import (
     COVERED,
     REST,

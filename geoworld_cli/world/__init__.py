@@ -3,10 +3,13 @@ COIN layout, with the true transition function (``world.json``) and true states
 (``states.json``) for oracle planners.
 
 Modules: ``presets`` (config, presets, difficulty), ``world`` (state semantics, the
-:class:`World` API), ``grammar`` (hierarchical branching task grammars), ``render`` (numpy
-renderer), ``encode`` (H.264 MP4), ``procedural`` / ``stand_in`` (dataset plans), ``writer``
-(layout files), ``pipeline`` (:func:`run_synth`), ``difficulty`` (ambiguity, oracle vs.
-retrieval).
+:class:`World` API), ``catalog`` (the actions of a scene), ``grammar`` (hierarchical branching
+task grammars), ``templates`` (sub-procedure templates), ``tasks`` (task families, per-video
+initial scenes), ``timeline`` (steps as frame spans), ``scene`` (slot geometry, per-video
+look), ``draw`` (drawing primitives and slots), ``render`` (numpy renderer), ``encode``
+(H.264 MP4), ``procedural`` / ``stand_in`` / ``stand_in_source`` (dataset plans), ``writer``
+(layout files), ``workers`` (render worker processes), ``pipeline`` (:func:`run_synth`),
+``difficulty`` (ambiguity, oracle vs. retrieval).
 """
 
 from geoworld_cli.world.difficulty import difficulty_report

@@ -33,7 +33,8 @@ from geoworld_cli.errors import ConfigError, RunBusyError
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 from geoworld_cli.world.encode import write_mp4
 from geoworld_cli.world.presets import DIFFICULTIES, NON_CONTENT_KEYS, SynthConfig
-from geoworld_cli.world.render import make_geometry, make_look, render_video
+from geoworld_cli.world.render import render_video
+from geoworld_cli.world.scene import make_geometry, make_look
 from geoworld_cli.world.workers import ParentWatch
 from geoworld_cli.world.writer import (
     DatasetPlan,

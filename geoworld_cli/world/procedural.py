@@ -16,16 +16,12 @@ import numpy as np
 from geoworld_cli import __version__
 from geoworld_cli.errors import ConfigError
 from geoworld_cli.run.fingerprint import to_jsonable
-from geoworld_cli.world.grammar import (
-    TEMPLATES,
-    Catalog,
-    TaskGrammar,
-    build_catalog,
-    generate_tasks,
-    vary_initial,
-)
+from geoworld_cli.world.catalog import Catalog, build_catalog
+from geoworld_cli.world.grammar import TaskGrammar
 from geoworld_cli.world.presets import SynthConfig
-from geoworld_cli.world.render import Span, Timeline, schedule
+from geoworld_cli.world.tasks import generate_tasks, vary_initial
+from geoworld_cli.world.templates import TEMPLATES
+from geoworld_cli.world.timeline import Span, Timeline, schedule
 from geoworld_cli.world.world import (
     COLOURS,
     FIELDS,

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli.run.atomic import atomic_write_bytes
-from geoworld_cli.world.render import Timeline
+from geoworld_cli.world.timeline import Timeline
 from geoworld_cli.world.world import (
     STATES_FILE,
     STATES_FORMAT,

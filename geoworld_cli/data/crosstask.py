@@ -29,8 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geoworld_cli.data.ids import check_id
-from geoworld_cli.data.loader import annotation_anomalies, find_videos, sort_segments
+from geoworld_cli.data.segments import annotation_anomalies, sort_segments
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
+from geoworld_cli.data.video_files import find_videos
 from geoworld_cli.errors import ConfigError, DataError
 
 VOCABULARIES = ("merged", "task")

@@ -9,6 +9,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, get_args
+
+#: The dataset kinds (``load_dataset(name, ...)``, ``--dataset``): the one definition of the
+#: names; ``synthetic`` is a ``geoworld synth`` folder in either annotation layout.
+DatasetName = Literal["crosstask", "coin", "synthetic"]
+DATASETS: tuple[str, ...] = get_args(DatasetName)
+#: The annotation layouts (file formats) of the real datasets, which synthetic datasets reuse.
+LayoutName = Literal["crosstask", "coin"]
+LAYOUTS: tuple[str, ...] = get_args(LayoutName)
 
 
 @dataclass(frozen=True)
@@ -50,7 +59,7 @@ class Task:
 class ProcedureDataset:
     """Tasks, vocabulary, videos (ordered) and what the reader noticed about the files."""
 
-    name: str  # "crosstask" | "coin" | "synthetic"
+    name: str  # one of DATASETS
     root: Path
     tasks: dict[str, Task]
     vocabulary: list[str]  # class names; index = class id

@@ -139,7 +139,8 @@ def render_spans(
 
 
 def plan_stand_in(cfg: SynthConfig) -> DatasetPlan:
-    from geoworld_cli.data.loader import annotation_anomalies, load_dataset
+    from geoworld_cli.data.loader import load_dataset
+    from geoworld_cli.data.segments import annotation_anomalies
 
     assert cfg.from_annotations is not None
     source = find_source(Path(cfg.from_annotations), cfg.layout)

@@ -1,6 +1,7 @@
 """``geoworld dataset info``: what a dataset folder holds and how many episodes it gives.
 
-Only typer/rich are imported at module level; the readers are imported inside the command.
+Only typer/rich and the dataset names (``data/types.py``) are imported at module level; the
+readers are imported inside the command.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import typer
 from rich.table import Table
 
 from geoworld_cli.cli.common import JsonOpt, console, err_console, handle_errors, lit, print_json
+from geoworld_cli.data.types import DatasetName
 
 dataset_app = typer.Typer(
     name="dataset",
@@ -31,7 +33,7 @@ def register(app: typer.Typer) -> None:
 @handle_errors
 def info(
     dataset: Annotated[
-        Literal["crosstask", "coin", "synthetic"],
+        DatasetName,
         typer.Option(
             "--dataset",
             help="Dataset kind. 'synthetic' reads a `geoworld synth` folder in either layout "

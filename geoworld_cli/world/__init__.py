@@ -10,6 +10,10 @@ look), ``draw`` (drawing primitives and slots), ``render`` (numpy renderer), ``e
 (H.264 MP4), ``procedural`` / ``stand_in`` / ``stand_in_source`` (dataset plans), ``writer``
 (layout files), ``workers`` (render worker processes), ``pipeline`` (:func:`run_synth`),
 ``difficulty`` (ambiguity, oracle vs. retrieval).
+
+Reading a generated dataset back is not done here: its annotations are in the real layouts, so
+``geoworld_cli.data.loader.load_dataset("synthetic", folder)`` reads them with the CrossTask or
+COIN reader like any dataset; only the true world (``World.load``) is read by this package.
 """
 
 from geoworld_cli.world.difficulty import difficulty_report

@@ -22,7 +22,8 @@ from geoworld_cli.data.video import PyAVReader, write_video
 from geoworld_cli.encoders.registry import get_encoder
 from geoworld_cli.errors import ConfigError
 from geoworld_cli.extraction.config import ExtractConfig
-from geoworld_cli.extraction.stage import KILL_ENV, plan_work, run_extract
+from geoworld_cli.extraction.stage import KILL_ENV, run_extract
+from geoworld_cli.extraction.work import plan_work
 from geoworld_cli.run import RunDir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -171,7 +172,7 @@ def test_extract_features_failures_and_store(tmp_path, data_root):
 
 def test_decode_error_mid_video_is_a_failure(tmp_path, data_root, monkeypatch):
     import geoworld_cli.data.video as video
-    import geoworld_cli.extraction.stage as extract
+    import geoworld_cli.extraction.pipe as extract
 
     real_open = video.open_video
 

@@ -17,18 +17,16 @@ import numpy as np
 import pytest
 import torch
 
-from geoworld_cli.analysis.landscape import (
+from geoworld_cli.analysis.surfaces import (
     EpisodeStates,
-    curvature_series,
     distance_landscape,
     episode_landscape,
     grid_coordinates,
     grid_points,
-    latent_delta,
     one_step_landscape,
     tangent_frame,
-    unique_rows,
 )
+from geoworld_cli.analysis.trends import curvature_series, latent_delta, unique_rows
 from geoworld_cli.errors import DataError
 from geoworld_cli.geometry import Euclidean, PoincareBall
 from geoworld_cli.geometry.hyperbolicity import relative_delta

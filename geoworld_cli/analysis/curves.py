@@ -22,6 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from geoworld_cli.errors import DataError
+
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "curves.png"
 TENSORBOARD_DIR = "tensorboard"
@@ -42,14 +44,26 @@ PANEL_TITLES = {
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """The complete records of a ``metrics.jsonl`` (a line cut by a kill is skipped)."""
+    return [rec for _, rec in metrics_lines(path) if isinstance(rec.get("step"), int)]
+
+
+def metrics_lines(path: Path, strict: bool = False) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, object) of each JSON-object line of a ``metrics.jsonl``; blank lines are
+    skipped. Any other line is skipped too, or with ``strict`` a DataError naming its line."""
     out = []
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
+    for lineno, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError:
+        except json.JSONDecodeError as e:
+            if strict:
+                raise DataError(path, f"line {lineno}", f"not valid JSON ({e.msg})") from e
             continue
-        if isinstance(rec, dict) and isinstance(rec.get("step"), int):
-            out.append(rec)
+        if isinstance(rec, dict):
+            out.append((lineno, rec))
+        elif strict:
+            raise DataError(path, f"line {lineno}", "expected a JSON object")
     return out
 
 

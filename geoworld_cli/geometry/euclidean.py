@@ -104,6 +104,11 @@ class Euclidean(nn.Module):
         """Same as :meth:`dist` (tangent vectors are points in flat space)."""
         return self.dist(u, v)
 
+    def norm_tangent(self, x: Tensor, u: Tensor) -> Tensor:
+        """Length of a tangent vector u at x under the flat metric (λ = 1): |u|_2, (..., D) ->
+        (...). The metric's norm, not :meth:`dist` (which may be the scaled mean L1)."""
+        return u.norm(dim=-1)
+
     def lambda_x(self, x: Tensor) -> Tensor:
         """Conformal factor of flat space: ones of shape (..., 1)."""
         return torch.ones_like(x[..., :1])

@@ -177,6 +177,12 @@ class PoincareBall(nn.Module):
             c = self._c(x)
             return 2 / (1 - c * (x * x).sum(-1, keepdim=True)).clamp_min(_MIN_NORM)
 
+    def norm_tangent(self, x: Tensor, u: Tensor) -> Tensor:
+        """Riemannian length |u|_x = λ_x·|u| of a tangent vector u at x: (..., D) -> (...)."""
+        with _no_autocast():
+            x, u = _upcast_pair(x, u)
+            return self.lambda_x(x).squeeze(-1) * u.norm(dim=-1)
+
     def expmap(self, x: Tensor, u: Tensor) -> Tensor:
         """Exponential map at x: x ⊕ tanh(sqrt(c)·λ_x|u|/2)·u/(sqrt(c)|u|)."""
         with _no_autocast():

@@ -79,7 +79,8 @@ def write_dataset(root: Path, videos: dict[str, float], steps: int, fps: int, si
 
 def decode_only(cfg) -> tuple[int, float]:
     """Decode the frames of every planned observation, as the extract does; (clips, seconds)."""
-    from geoworld_cli.data.video import ObservationSpec, open_video, plan_observations
+    from geoworld_cli.data.observations import ObservationSpec, plan_observations
+    from geoworld_cli.data.video import open_video
     from geoworld_cli.extraction.pipe import CHUNK_FRAMES, _chunks
     from geoworld_cli.extraction.work import plan_work
 

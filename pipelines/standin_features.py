@@ -38,7 +38,8 @@ def per_second_features(ds, dim: int) -> dict[str, np.ndarray]:
     """Video id -> (L, dim) float32: the pixels encoding of the frame at k + 0.5 s."""
     import torch
 
-    from geoworld_cli.data.video import open_video, time_to_frame
+    from geoworld_cli.data.observations import time_to_frame
+    from geoworld_cli.data.video import open_video
     from geoworld_cli.encoders.registry import get_encoder
 
     enc = get_encoder("pixels", dim=dim, size=32)

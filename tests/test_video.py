@@ -5,19 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from geoworld_cli.data.observations import (
+    AnnotationPastEnd,
+    ObservationSpec,
+    observation_times,
+    plan_observations,
+    time_to_frame,
+)
 from geoworld_cli.data.types import Segment, Video
 from geoworld_cli.data.video import (
-    AnnotationPastEnd,
     DecordReader,
-    ObservationSpec,
     PyAVReader,
     VideoError,
     VideoInfo,
     decord_available,
-    observation_times,
     open_video,
-    plan_observations,
-    time_to_frame,
     write_video,
 )
 

@@ -196,7 +196,8 @@ def _decode_video(v: Video, part: int, cfg: ExtractConfig, spec, pipe: _Pipe, st
     reason). A failure after some chunks were sent drops the video: its features are ignored."""
     import torch
 
-    from geoworld_cli.data.video import AnnotationPastEnd, VideoError, open_video, plan_observations
+    from geoworld_cli.data.observations import AnnotationPastEnd, plan_observations
+    from geoworld_cli.data.video import VideoError, open_video
 
     rec = fs.video_record(v, v.path, part)
     if v.split is None:

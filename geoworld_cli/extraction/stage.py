@@ -295,7 +295,7 @@ def _compute_missing(
         info_of, observation = (lambda: w.encoder_info), observation_meta(cfg)
         produced = import_parts(w, todo, progress)
     else:
-        from geoworld_cli.data.video import ObservationSpec
+        from geoworld_cli.data.observations import ObservationSpec
         from geoworld_cli.encoders.registry import get_encoder
         from geoworld_cli.extraction.pipe import encode_parts
 

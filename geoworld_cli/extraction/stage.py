@@ -1,8 +1,9 @@
 """The ``extract`` stage: decode observation clips, run the frozen encoder, cache features.
 
 ``run_extract(run, cfg)`` reads a dataset (annotations + videos), applies its split, plans a
-``pre`` and a ``post`` observation for every annotated step (``data/video.py``), encodes them in
-batches and writes the Parquet feature store described in ``data/features.py``.
+``pre`` and a ``post`` observation for every annotated step (``data/observations.py``),
+encodes them in batches and writes the Parquet feature store described in
+``data/features.py``.
 
 The work is planned in ``work.py`` (dataset, split, parts, work id), cut into part files whose
 bookkeeping (resume, shards, merge, tables) is in ``parts.py``, and computed by the threaded

@@ -85,7 +85,26 @@ for module in (
 
 
 def main() -> None:
-    app(prog_name="geoworld")
+    """The ``geoworld`` entry point: the app's exit code, or 130 for a Ctrl-C at any moment.
+
+    Once the command has ended, SIGINT is ignored: at teardown Python restores the default
+    action, and a late Ctrl-C would end the process by the signal (exit -2), not with its code.
+    """
+    import signal
+    import sys
+
+    try:
+        try:
+            app(prog_name="geoworld")
+            code: int | str | None = 0
+        except SystemExit as e:
+            code = e.code
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except KeyboardInterrupt:  # before a command began (option parsing) or as it ended
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        sys.stderr.write("interrupted; rerun the same command to resume\n")
+        code = 130
+    raise SystemExit(code)
 
 
 if __name__ == "__main__":

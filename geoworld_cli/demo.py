@@ -184,7 +184,7 @@ def run_demo(
     from geoworld_cli.extraction.config import ExtractConfig
     from geoworld_cli.extraction.stage import run_extract
     from geoworld_cli.planning.config import PlanConfig
-    from geoworld_cli.planning.planner import run_plan
+    from geoworld_cli.planning.stage import run_plan
     from geoworld_cli.training.grl import GRLConfig, run_grl
     from geoworld_cli.training.sft import SFTConfig, run_sft
 

@@ -188,7 +188,7 @@ def plan(
     """
     from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.planning.config import PlanConfig
-    from geoworld_cli.planning.planner import run_plan, search_gap_report
+    from geoworld_cli.planning.stage import run_plan, search_gap_report
 
     recipe = load_recipe(config)
     source = str(config) if config else "config"

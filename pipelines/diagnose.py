@@ -33,8 +33,9 @@ import torch
 
 from geoworld_cli.data.features import FeatureStore
 from geoworld_cli.planning.cem import CategoricalCEMConfig, CEMPlanner
+from geoworld_cli.planning.episodes import episodes_for, task_vocabulary
 from geoworld_cli.planning.exhaustive import ExhaustivePlanner
-from geoworld_cli.planning.stage import ModelStates, episodes_for, load_model, task_vocabulary
+from geoworld_cli.planning.models import ModelStates, load_model
 from geoworld_cli.planning.types import task_mask
 from geoworld_cli.training.data import validation_view
 

@@ -197,7 +197,8 @@ def test_val_split_plans_the_held_out_training_videos_only(tmp_path, world_run):
     """plan --split val: episodes of exactly the videos SFT held out; retrieval searches the
     other training videos only; a checkpoint held out with other settings is refused."""
     from geoworld_cli.planning.config import PlanConfig
-    from geoworld_cli.planning.stage import read_plans, run_plan
+    from geoworld_cli.planning.plans_file import read_plans
+    from geoworld_cli.planning.stage import run_plan
 
     run = RunDir(tmp_path / "val", source=RunDir(world_run, create=False))
     _train(run, "sft", val_fraction=0.3)

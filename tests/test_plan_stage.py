@@ -33,7 +33,9 @@ from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.metrics import plan_metrics
 from geoworld_cli.planning.config import PlanConfig
-from geoworld_cli.planning.stage import _oracle_planner, read_plans, run_plan, search_gap_report
+from geoworld_cli.planning.plans_file import read_plans
+from geoworld_cli.planning.registry import oracle_planner as _oracle_planner
+from geoworld_cli.planning.stage import run_plan, search_gap_report
 from geoworld_cli.run import RunDir, execute_stage
 
 D = 16
@@ -343,7 +345,7 @@ def test_task_vocabulary_uses_training_annotations_only():
     from pathlib import Path
 
     from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
-    from geoworld_cli.planning.stage import task_vocabulary
+    from geoworld_cli.planning.episodes import task_vocabulary
 
     def video(vid, task, actions, split):
         segs = [Segment(step=a + 1, action=a, start=i, end=i + 0.5) for i, a in enumerate(actions)]

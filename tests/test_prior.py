@@ -15,8 +15,9 @@ from geoworld_cli.errors import ConfigError, DataError
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, row_label
 from geoworld_cli.planning.cem import CategoricalCEMConfig, categorical_cem
 from geoworld_cli.planning.config import PlanConfig
-from geoworld_cli.planning.stage import read_plans, run_plan
+from geoworld_cli.planning.plans_file import read_plans
 from geoworld_cli.planning.prior import TransitionPrior, fit_from_dataset
+from geoworld_cli.planning.stage import run_plan
 from geoworld_cli.run import RunDir
 
 SEQS = [[0, 1, 2], [0, 1], [1, 2, 2]]

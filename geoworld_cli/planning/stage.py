@@ -1,32 +1,21 @@
 """The ``plan`` stage: plans for every episode of a split, per method, checkpoint and horizon.
 
-Each (method, checkpoint, horizon) is its own stage, key ``plan.<label>-<checkpoint>-T<h>``,
-writing ``RUN/plans/<label>-<checkpoint>-T<h>/``:
+Each (method, checkpoint, horizon) is its own stage, key ``plan.<label>-<checkpoint>-T<h>``
+(``PlanConfig.stage_key``), writing ``RUN/plans/<label>-<checkpoint>-T<h>/``:
 
-- ``plans.parquet``: one row per episode — episode_id, video_id, task_id, horizon, pred
-  (list<int32>), gt (list<int32>), energy_pred, energy_gt (float64; null for methods without a
-  model), then method-specific columns (exhaustive: ``sequences`` searched; oracle:
-  ``valid_sequences`` = number of length-T sequences reaching the true goal, ``reached``;
-  retrieval: ``retrieved`` episode id, ``retrieval_distance``). The schema metadata key
-  ``geoworld`` holds the stage config as JSON.
+- ``plans.parquet``: one row per episode (columns in ``plans_file.py``).
 - ``summary.json``: counts, timings (``episodes_per_s`` counts the planner's time only: not
-  loading, encoding or the ground truth's energy), SR/mAcc/mIoU, energies, model geometry.
+  loading, encoding or the ground truth's energy), SR/mAcc/mIoU, energies, model geometry, and
+  ``identity``: what the stage is, as data (``evaluation/identity.py``; ``evaluate`` reads it).
 
 ``label`` is the method, with ``_task`` appended when candidates are restricted to the
 episode's task and then ``_prior`` when CEM adds a step-transition prior to its score
-(``prior_weight`` > 0; e.g. ``cem_task_prior``), each reported separately. Methods ``cem`` and
-``exhaustive`` search a world model (checkpoint ``sft`` or ``grl``:
-``RUN/<checkpoint>/model.safetensors`` of the run where that stage completed, this one or
-``--from``); ``random``, ``retrieval`` and ``oracle`` use none (checkpoint ``none``).
-Features come from the completed ``extract``.
-
-States, in float32: s_1 = ``model.encode(x_1)`` (the online projection, what the predictor is
-fed in training) and the goal = ``model.encode_target(x_{T+1})`` (the EMA target projection,
-what predictions are trained to match); ``goal_projection = "online"`` encodes the goal with
-the online projection instead. The ground-truth sequence's energy is computed the same way.
-
-Task restriction: the candidate actions of an episode are the step classes annotated in any
-video of its task (every split: the task's step list, not the test labels of that episode).
+(``prior_weight`` > 0; e.g. ``cem_task_prior``), each reported separately. The planners are
+built by the registry (``registry.py``): those with ``uses_model`` (cem, exhaustive) search a
+world model (checkpoint ``sft`` or ``grl``: ``RUN/<checkpoint>/model.safetensors`` of the run
+where that stage completed, this one or ``--from``; ``models.py``); ``random``, ``retrieval``
+and ``oracle`` use none (checkpoint ``none``). Features come from the completed ``extract``;
+episodes and task candidates from ``episodes.py``.
 
 Step prior (cem only, off by default): with ``prior_weight`` w > 0, CEM minimises
 ``energy + w * prior.cost(sequence)`` where the prior is a first-order Markov chain over step
@@ -41,8 +30,6 @@ change plans at most through float rounding (a near-tie resolved the other way).
 
 from __future__ import annotations
 
-import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -53,15 +40,14 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.device import resolve_device
-from geoworld_cli.errors import ConfigError, DataError, RunError
-from geoworld_cli.planning.config import (
-    MODEL_METHODS,
-    PERFORMANCE_FIELDS,
-    PlanConfig,
-)
+from geoworld_cli.errors import DataError
+from geoworld_cli.planning.config import PERFORMANCE_FIELDS, PlanConfig
+from geoworld_cli.planning.episodes import episodes_for, task_vocabulary, validation_dataset
+from geoworld_cli.planning.models import ModelStates, check_model, checkpoint_path, load_model
+from geoworld_cli.planning.plans_file import PLANS_FILE, read_plans, write_plans
+from geoworld_cli.planning.registry import PlannerContext, PlannerSpec, planner_spec
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
-from geoworld_cli.run import RunDir, atomic_path, atomic_write_json, execute_stage
-from geoworld_cli.run.artifacts import MODEL_FILE
+from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
 
 
 @dataclass
@@ -77,7 +63,7 @@ class PlanSetResult:
 
     @property
     def plans_path(self) -> Path:
-        return self.out_dir / "plans.parquet"
+        return self.out_dir / PLANS_FILE
 
 
 @dataclass
@@ -88,119 +74,6 @@ class PlanResult:
 Progress = Callable[[str, int, int], None]
 
 
-# ------------------------------------------------------------------------------ resolution
-def checkpoint_path(run: RunDir, checkpoint: str) -> Path:
-    """``<checkpoint>/model.safetensors`` of the run where that stage completed."""
-    path = run.find(checkpoint).path(checkpoint, MODEL_FILE)
-    if not path.is_file():
-        raise RunError(
-            f"{path}: the {checkpoint} checkpoint is missing; rerun `geoworld {checkpoint} --force`"
-        )
-    return path
-
-
-def load_model(path: Path, device: torch.device):
-    """The world model of a checkpoint, in eval mode, float32, on ``device``."""
-    from geoworld_cli.models.checkpoint import load_world_model
-
-    model = load_world_model(path)
-    return model.to(device=device, dtype=torch.float32).eval()
-
-
-def check_model(model, path: Path, store, num_actions: int, horizon: int) -> None:
-    """ConfigError when the checkpoint does not fit the features, vocabulary or horizon."""
-    mc = model.config
-    if mc.feature_dim != store.dim:
-        raise ConfigError(
-            f"{path}: model expects {mc.feature_dim}-d features but the extract {store.root} "
-            f"has {store.dim}-d ones (another encoder?); train on this extract"
-        )
-    if mc.num_actions != num_actions:
-        raise ConfigError(
-            f"{path}: model has {mc.num_actions} step classes but the dataset has "
-            f"{num_actions} (another vocabulary?)"
-        )
-    if getattr(mc, "positional", "learned") == "learned" and horizon > mc.max_steps:
-        raise ConfigError(
-            f"horizon {horizon} exceeds max_steps = {mc.max_steps} of the model {path}"
-        )
-
-
-def task_vocabulary(ds) -> dict[str, list[int]]:
-    """Task id -> sorted step classes annotated in the task's TRAINING videos.
-
-    Test annotations never enter the candidate set; a task without training videos (PDPP's
-    COIN split has 13) gets the whole vocabulary.
-    """
-    vocab: dict[str, set[int]] = {}
-    for v in ds.videos.values():
-        steps = vocab.setdefault(v.task_id, set())
-        if v.split == "train":
-            steps.update(s.action for s in v.segments)
-    everything = list(range(len(ds.vocabulary)))
-    return {t: sorted(a) if a else everything for t, a in vocab.items()}
-
-
-def validation_dataset(ds, cfg: PlanConfig, checkpoint: Path | None):
-    """``ds`` with the held-out training videos labelled "val" (``training/data.py``
-    ``validation_view``); ConfigError when the checkpoint's training held out other videos."""
-    from geoworld_cli.training.data import validation_view
-
-    view, val_ids = validation_view(ds, cfg.val_fraction, cfg.val_seed)
-    if checkpoint is not None:
-        try:
-            recorded = json.loads((checkpoint.parent / "summary.json").read_text())
-        except (OSError, ValueError):
-            recorded = {}
-        trained = recorded.get("val_video_ids") if isinstance(recorded, dict) else None
-        if trained is None:
-            raise ConfigError(
-                f"{checkpoint}: this checkpoint does not record its held-out videos (trained "
-                "before `--split val` existed); retrain it to plan validation episodes"
-            )
-        if sorted(trained) != sorted(val_ids):
-            raise ConfigError(
-                f"{checkpoint}: the checkpoint was validated on other held-out videos than "
-                f"--val-fraction {cfg.val_fraction} --val-seed {cfg.val_seed} give; pass the "
-                "training stages' values"
-            )
-    return view
-
-
-def episodes_for(store, ds, horizon: int, convention: str, split: str) -> tuple[list, int]:
-    """The split's episodes whose features are all present, and how many were dropped."""
-    from geoworld_cli.data.episodes import build_episodes
-
-    candidates = build_episodes(ds, horizon, convention=convention, split=split)
-    kept = store.available(candidates)
-    return list(kept), len(candidates) - len(kept)
-
-
-class ModelStates:
-    """``episodes -> (s1, goal)``: encoded start and goal states (float32, on the model's
-    device), see the module docstring for the projections used."""
-
-    def __init__(self, model, store, device: torch.device, goal_projection: str = "target"):
-        self.model = model
-        self.store = store
-        self.device = device
-        self.goal_projection = goal_projection
-
-    @torch.no_grad()
-    def __call__(self, episodes: Sequence) -> tuple[Tensor, Tensor]:
-        import numpy as np
-
-        x = self.store.episode_states(episodes)  # (E, T+1, D)
-        x = torch.from_numpy(np.ascontiguousarray(x)).to(self.device, torch.float32)
-        s1 = self.model.encode(x[:, 0]).float()
-        goal_enc = self.model.encode
-        if self.goal_projection == "target" and hasattr(self.model, "encode_target"):
-            goal_enc = self.model.encode_target
-        goal = goal_enc(x[:, -1]).float()
-        return s1, goal
-
-
-# ----------------------------------------------------------------------------------- stage
 def run_plan(
     run: RunDir, cfg: PlanConfig, force: bool = False, progress: Progress | None = None
 ) -> PlanResult:
@@ -208,29 +81,24 @@ def run_plan(
 
     ``progress(key, done, total)`` is called after each block of episodes.
     """
-    cfg.validate()
-    extract_dir = run.find("extract").path("extract")
-    inputs: dict[str, Path] = {"extract": extract_dir}
-    if cfg.method in MODEL_METHODS:
-        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
-    if cfg.method == "oracle":  # the true world is an input too
-        from geoworld_cli.data.synthetic.world import STATES_FILE, WORLD_FILE
-        from geoworld_cli.data.table import load_dataset_table
-
-        folder = world_folder(load_dataset_table(extract_dir / "dataset.parquet"))
-        inputs["world"] = folder / WORLD_FILE
-        inputs["states"] = folder / STATES_FILE
     from geoworld_cli.evaluation.identity import plan_identity
 
-    identity = plan_identity(run, cfg)  # what the stage is, as data (summary.json "identity")
+    cfg.validate()
+    spec = planner_spec(cfg.method)
+    extract_dir = run.find("extract").path("extract")
+    inputs: dict[str, Path] = {"extract": extract_dir}
+    if spec.uses_model:
+        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
+    if spec.inputs is not None:
+        inputs.update(spec.inputs(extract_dir))
     sets = []
     for h in cfg.horizons:
         key = cfg.stage_key(h)
         out_dir = f"plans/{cfg.stage_name(h)}"
 
         def body(ctx, h=h, key=key) -> dict[str, Any]:
-            ident = {**identity, "horizon": h}
-            return _plan_horizon(ctx.out, cfg, h, key, inputs, progress, ident)
+            identity = plan_identity(run, cfg, h)  # what the stage is (summary.json "identity")
+            return _plan_horizon(ctx.out, cfg, spec, h, key, inputs, progress, identity)
 
         outcome = execute_stage(
             run, key, cfg.stage_config(h), inputs, body, force=force, out_dir=out_dir
@@ -240,135 +108,42 @@ def run_plan(
     return PlanResult(sets)
 
 
-def _build_planner(cfg: PlanConfig, horizon: int, store, ds, inputs: dict[str, Path]):
-    """(planner, model or None, states or None, extra summary fields)."""
+def planner_context(
+    cfg: PlanConfig, spec: PlannerSpec, horizon: int, store, ds, inputs: dict[str, Path]
+) -> PlannerContext:
+    """The builder's context: the candidate mask and, for a model planner, the loaded and
+    checked model, its states and the model's summary fields."""
     num_actions = len(ds.vocabulary)
-    vocab = task_vocabulary(ds) if cfg.restrict_to_task else None
+    ctx = PlannerContext(cfg, horizon, store, ds, inputs, num_actions)
+    ctx.info["num_actions"] = num_actions
+    if cfg.restrict_to_task:
+        vocab = task_vocabulary(ds)
 
-    def mask(episodes: Sequence) -> Tensor:
-        return task_mask([e.task_id for e in episodes], lambda t: vocab[t], num_actions)
+        def mask(episodes: Sequence) -> Tensor:
+            return task_mask([e.task_id for e in episodes], lambda t: vocab[t], num_actions)
 
-    mask_fn = mask if cfg.restrict_to_task else None
-    info: dict[str, Any] = {"num_actions": num_actions}
-    if cfg.method in MODEL_METHODS:
+        ctx.mask = mask
+    if spec.uses_model:
         device = resolve_device(cfg.device)
         path = inputs["checkpoint"]
-        model = load_model(path, device)
-        check_model(model, path, store, num_actions, horizon)
-        states = ModelStates(model, store, device, cfg.goal_projection)
-        info["geometry"] = model.config.geometry
-        info["model_preset"] = getattr(model.config, "preset", None)
-        info["checkpoint_path"] = str(path)
-        if cfg.method == "cem":
-            from geoworld_cli.planning.cem import CategoricalCEMConfig, CEMPlanner
-
-            ccfg = CategoricalCEMConfig(
-                samples=cfg.samples,
-                elites=cfg.elites,
-                iterations=cfg.iterations,
-                smoothing=cfg.smoothing,
-                alpha=cfg.alpha,
-                max_batch=cfg.max_batch,
-                sharing=cfg.sharing,
-                precision=cfg.precision,
-            )
-            prior_cost = None
-            if cfg.uses_prior:
-                from geoworld_cli.planning.prior import fit_from_dataset
-
-                prior = fit_from_dataset(ds, cfg.prior_smoothing, cfg.prior_start)
-                prior_cost = prior.cost
-                info["prior"] = prior.to_dict()
-            planner = CEMPlanner(
-                model, states, num_actions, ccfg, cfg.seed, mask_fn, prior_cost, cfg.prior_weight
-            )
-        else:
-            from geoworld_cli.planning.exhaustive import ExhaustivePlanner
-
-            planner = ExhaustivePlanner(
-                model, states, num_actions, cfg.max_batch, cfg.exhaustive_limit, mask_fn
-            )
-        return planner, model, states, info
-    if cfg.method == "random":
-        from geoworld_cli.planning.baselines import RandomPlanner
-
-        return RandomPlanner(num_actions, cfg.seed, mask_fn), None, None, info
-    if cfg.method == "retrieval":
-        return _retrieval_planner(cfg, horizon, store, ds), None, None, info
-    return _oracle_planner(cfg, ds, num_actions), None, None, info
-
-
-def _retrieval_planner(cfg: PlanConfig, horizon: int, store, ds):
-    import numpy as np
-
-    from geoworld_cli.planning.baselines import RetrievalPlanner
-
-    train, _ = episodes_for(store, ds, horizon, cfg.convention, "train")
-    if not train:
-        raise DataError(
-            store.root,
-            None,
-            f"retrieval needs training episodes of horizon {horizon} with features; the "
-            f"split 'train' has none",
-        )
-    x = store.episode_states(train)
-    actions = torch.tensor([list(e.actions) for e in train], dtype=torch.int64)
-
-    def features(episodes: Sequence) -> tuple[Tensor, Tensor]:
-        q = np.ascontiguousarray(store.episode_states(episodes))
-        return torch.from_numpy(q[:, 0]), torch.from_numpy(q[:, -1])
-
-    return RetrievalPlanner(
-        torch.from_numpy(np.ascontiguousarray(x[:, 0])),
-        torch.from_numpy(np.ascontiguousarray(x[:, -1])),
-        actions,
-        features,
-        cfg.retrieval_metric,
-        [e.episode_id for e in train],
-    )
-
-
-def world_folder(ds) -> Path:
-    """The dataset folder (where a synthetic dataset keeps world.json and states.json)."""
-    root = Path(ds.root)
-    return root.parent if root.is_file() else root
-
-
-def _oracle_planner(cfg: PlanConfig, ds, num_actions: int):
-    from geoworld_cli.data.synthetic.world import WORLD_FILE, World
-    from geoworld_cli.planning.baselines import OraclePlanner
-
-    folder = world_folder(ds)
-    if ds.name != "synthetic":
-        raise ConfigError(
-            f"method 'oracle' needs a synthetic dataset (its {WORLD_FILE} holds the true "
-            f"transitions); the extract's dataset is {ds.name!r} at {ds.root}"
-        )
-    if not (folder / WORLD_FILE).is_file():
-        raise DataError(
-            folder / WORLD_FILE,
-            None,
-            "the synthetic dataset's true world is missing (moved since the extract?); "
-            "the oracle needs the folder written by geoworld synth",
-        )
-    world = World.load(folder)
-    if world.num_actions != num_actions:
-        raise DataError(
-            folder / WORLD_FILE,
-            "actions",
-            f"{world.num_actions} actions, but the dataset vocabulary has {num_actions}",
-        )
-    return OraclePlanner(world, cfg.restrict_to_task, cfg.oracle_max_states)
+        ctx.model = load_model(path, device)
+        check_model(ctx.model, path, store, num_actions, horizon)
+        ctx.states = ModelStates(ctx.model, store, device, cfg.goal_projection)
+        ctx.info["geometry"] = ctx.model.config.geometry
+        ctx.info["model_preset"] = getattr(ctx.model.config, "preset", None)
+        ctx.info["checkpoint_path"] = str(path)
+    return ctx
 
 
 def _plan_horizon(
     out: Path,
     cfg: PlanConfig,
+    spec: PlannerSpec,
     horizon: int,
     key: str,
     inputs: dict[str, Path],
     progress: Progress | None,
-    identity: dict[str, Any] | None = None,
+    identity: dict[str, Any],
 ) -> dict[str, Any]:
     from geoworld_cli.data.features import FeatureStore
 
@@ -385,7 +160,9 @@ def _plan_horizon(
             f"no '{cfg.split}' episode of horizon {horizon} has features "
             f"({dropped} dropped for missing features); check the split and extract",
         )
-    planner, model, states, info = _build_planner(cfg, horizon, store, ds, inputs)
+    ctx = planner_context(cfg, spec, horizon, store, ds, inputs)
+    planner = spec.build(ctx)
+    model, states, info = ctx.model, ctx.states, ctx.info
     if hasattr(planner, "check"):
         planner.check(horizon, episodes)
     t_setup = time.perf_counter() - t_start
@@ -417,11 +194,9 @@ def _plan_horizon(
     e_pred = torch.cat(energies) if energies else None
     e_gt = torch.cat(energies_gt) if energies_gt else None
     extra = {name: torch.cat(cols) for name, cols in extras.items()}
-    if "retrieved" in extra:
-        ids = planner.train_ids
-        extra["retrieved"] = [ids[i] for i in extra["retrieved"].tolist()]
+    finished = spec.finish(planner, extra) if spec.finish is not None else {}
     meta = {"stage": key, "config": cfg.stage_config(horizon), "identity": identity, **info}
-    write_plans(out / "plans.parquet", episodes, pred, gt, e_pred, e_gt, extra, meta)
+    write_plans(out / PLANS_FILE, episodes, pred, gt, e_pred, e_gt, extra, meta)
 
     summary: dict[str, Any] = {
         "stage": key,
@@ -452,10 +227,7 @@ def _plan_horizon(
         summary["pred_energy_le_gt"] = float((e_pred <= e_gt).double().mean())
     if hasattr(planner, "evaluated"):
         summary["model_steps"] = int(planner.evaluated)
-    if "valid_sequences" in extra:
-        summary["oracle_reached"] = float(extra["reached"].double().mean())
-        summary["oracle_mean_valid_sequences"] = float(extra["valid_sequences"].double().mean())
-        summary["oracle_ambiguous"] = float((extra["valid_sequences"] > 1).double().mean())
+    summary.update(finished)
     atomic_write_json(out / "summary.json", summary)
     return summary
 
@@ -469,81 +241,19 @@ def quick_metrics(pred: Tensor, gt: Tensor) -> dict[str, float] | None:
     return plan_metrics(pred.numpy(), gt.numpy())
 
 
-def write_plans(
-    path: Path,
-    episodes: Sequence,
-    pred: Tensor,
-    gt: Tensor,
-    energy_pred: Tensor | None,
-    energy_gt: Tensor | None,
-    extra: dict[str, Any],
-    meta: dict[str, Any],
-) -> None:
-    """Write ``plans.parquet`` atomically (columns in the module docstring)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    n = len(episodes)
-
-    def energy_col(e: Tensor | None) -> pa.Array:
-        if e is None:
-            return pa.nulls(n, pa.float64())
-        vals = e.double().tolist()
-        if not all(math.isfinite(v) for v in vals):
-            raise FloatingPointError(f"non-finite energy in the plans of {path}")
-        return pa.array(vals, pa.float64())
-
-    cols: dict[str, pa.Array] = {
-        "episode_id": pa.array([e.episode_id for e in episodes], pa.string()),
-        "video_id": pa.array([e.video_id for e in episodes], pa.string()),
-        "task_id": pa.array([e.task_id for e in episodes], pa.string()),
-        "horizon": pa.array([e.horizon for e in episodes], pa.int32()),
-        "pred": pa.array(pred.tolist(), pa.list_(pa.int32())),
-        "gt": pa.array(gt.tolist(), pa.list_(pa.int32())),
-        "energy_pred": energy_col(energy_pred),
-        "energy_gt": energy_col(energy_gt),
-    }
-    for name, col in extra.items():
-        if isinstance(col, Tensor):
-            if col.dtype == torch.bool:
-                cols[name] = pa.array(col.tolist(), pa.bool_())
-            elif col.is_floating_point():
-                cols[name] = pa.array(col.double().tolist(), pa.float64())
-            else:
-                cols[name] = pa.array(col.tolist(), pa.int64())
-        else:
-            cols[name] = pa.array(list(col))
-    table = pa.table(cols)
-    blob = json.dumps(meta, sort_keys=True, default=str).encode()
-    table = table.replace_schema_metadata({b"geoworld": blob})
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
-
-
-def read_plans(path: Path) -> dict[str, Any]:
-    """A plans.parquet as ``{column: list}`` plus ``meta`` (the stage config)."""
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(path)
-    out: dict[str, Any] = table.to_pydict()
-    raw = (table.schema.metadata or {}).get(b"geoworld")
-    out["meta"] = json.loads(raw) if raw else {}
-    return out
-
-
 def search_gap_report(run: RunDir, checkpoint: str, horizon: int, task: bool = False):
     """Search gap of CEM against exhaustive search for one checkpoint and horizon, from their
-    plans in ``run`` (None unless both completed). See ``exhaustive.search_gap``."""
+    test plans (no tag) in ``run`` (None unless both completed). See ``exhaustive.search_gap``."""
     from geoworld_cli.planning.exhaustive import search_gap
 
-    suffix = "_task" if task else ""
     paths = {}
     for method in ("cem", "exhaustive"):
-        key = f"plan.{method}{suffix}-{checkpoint}-T{horizon}"
+        cfg = PlanConfig(method=method, checkpoint=checkpoint, restrict_to_task=task)
+        key = cfg.stage_key(horizon)
         rec = run.record(key)
         if not rec or rec.get("status") != "done":
             return None
-        paths[method] = run.path(rec.get("out_dir", f"plans/{key[5:]}"), "plans.parquet")
+        paths[method] = run.path(rec.get("out_dir", f"plans/{cfg.stage_name(horizon)}"), PLANS_FILE)
     cem, exact = read_plans(paths["cem"]), read_plans(paths["exhaustive"])
     order = {eid: i for i, eid in enumerate(exact["episode_id"])}
     if set(order) != set(cem["episode_id"]):

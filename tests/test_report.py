@@ -52,9 +52,55 @@ CASE = [
 ]
 
 
-def write_plan(run: RunDir, method: str, checkpoint: str, horizon: int, rows) -> Path:
-    """Record a completed plan stage with ``rows`` = (episode, task, pred, gt, e_pred, e_gt)."""
+def plan_identity(run: RunDir, method: str, checkpoint: str, horizon: int, **kw) -> dict:
+    """The ``identity`` the plan stage would write for ``method`` (a label such as
+    ``cem_task``) in ``run``: over a real checkpoint through ``model_run_identity``, otherwise
+    from the training stage's recorded config (these fixtures record configs only)."""
+    from geoworld_cli.evaluation.identity import model_run_identity
+
+    prior = method.endswith("_prior")
+    base = method.removesuffix("_prior")
+    restricted = base.endswith("_task")
+    ident = {
+        "method": base.removesuffix("_task"),
+        "label": method,
+        "checkpoint": checkpoint,
+        "horizon": horizon,
+        "split": "test",
+        "restrict_to_task": restricted,
+        "prior_weight": 1.0 if prior else 0.0,
+        "tag": "",
+        "plan_seed": 0,
+        "cem_budget": None,
+        "geometry": None,
+        "objective": None,
+        "training_seed": None,
+        "model_preset": None,
+        "training_run": None,
+    }
+    if checkpoint != "none":
+        config, sft = (_recorded(run, stage) for stage in (checkpoint, "sft"))
+        if (run.root / checkpoint / "model.safetensors").is_file():
+            ident.update(model_run_identity(run, checkpoint))
+        else:  # the fixtures' model stages record configs, not checkpoints
+            found = [c.get("geometry") or c.get("model", {}).get("geometry") for c in (config, sft)]
+            ident["geometry"] = next((g for g in found if g), None)
+            ident["objective"] = config.get("objective") or sft.get("objective") or "anticollapse"
+            ident["training_seed"] = config.get("seed", sft.get("seed"))
+    ident.update(kw)
+    return ident
+
+
+def _recorded(run: RunDir, stage: str) -> dict:
+    rec = run.record(stage) or {}
+    return rec.get("config") or {}
+
+
+def write_plan(run: RunDir, method: str, checkpoint: str, horizon: int, rows, **identity) -> Path:
+    """Record a completed plan stage with ``rows`` = (episode, task, pred, gt, e_pred, e_gt);
+    its summary.json holds the ``identity`` the plan stage writes (``identity`` overrides)."""
     name = f"{method}-{checkpoint}-T{horizon}"
+    ident = plan_identity(run, method, checkpoint, horizon, **identity)
 
     def body(ctx):
         table = pa.table(
@@ -71,7 +117,7 @@ def write_plan(run: RunDir, method: str, checkpoint: str, horizon: int, rows) ->
             schema=PLAN_SCHEMA,
         )
         pq.write_table(table, ctx.out / "plans.parquet")
-        atomic_write_json(ctx.out / "summary.json", {"episodes": len(rows)})
+        atomic_write_json(ctx.out / "summary.json", {"episodes": len(rows), "identity": ident})
         return {"episodes": len(rows)}
 
     cfg = {"method": method, "checkpoint": checkpoint, "horizon": horizon}
@@ -241,12 +287,12 @@ def test_evaluate_stage_writes_skips_and_goes_stale(two_runs):
     assert rows["Euclidean SFT"]["horizons"]["3"]["episodes"] == 5
 
 
-def test_geometry_from_summary_or_checkpoint_and_failed_stages_left_out(tmp_path):
+def test_geometry_from_identity_and_failed_stages_left_out(tmp_path):
     from geoworld_cli.models.checkpoint import save_world_model
     from geoworld_cli.models.config import ModelConfig
     from geoworld_cli.models.world_model import WorldModel
 
-    # No stage config names the geometry: it is read from the checkpoint's header.
+    # No stage config names the geometry: the identity reads it from the checkpoint's header.
     run = RunDir(tmp_path / "ckpt")
     model = WorldModel(
         ModelConfig(preset="tiny", geometry="euclidean", feature_dim=4, num_actions=3)
@@ -258,11 +304,13 @@ def test_geometry_from_summary_or_checkpoint_and_failed_stages_left_out(tmp_path
         {},
         lambda ctx: save_world_model(model, ctx.out / "model.safetensors") and {},
     )
-    write_plan(run, "exhaustive", "sft", 3, CASE)
-    # The plan's summary.json (as the plan stage writes it) names the geometry.
+    folder = write_plan(run, "exhaustive", "sft", 3, CASE)
+    ident = json.loads((folder / "summary.json").read_text())["identity"]
+    assert ident["geometry"] == "euclidean" and ident["model_preset"] == "tiny"
+    assert ident["objective"] == "anticollapse"  # recorded by no stage: the pre-preset default
+    # A run with no model stage at all: the plan's identity alone names the geometry.
     other = RunDir(tmp_path / "summary")
-    folder = write_plan(other, "cem", "grl", 3, CASE)
-    atomic_write_json(folder / "summary.json", {"geometry": "hyperbolic", "episodes": 5})
+    write_plan(other, "cem", "grl", 3, CASE, geometry="hyperbolic", objective="anticollapse")
 
     def crash(ctx):
         raise RuntimeError("killed")
@@ -272,9 +320,10 @@ def test_geometry_from_summary_or_checkpoint_and_failed_stages_left_out(tmp_path
     labels = [r["label"] for r in build_report([run, other])["rows"]]
     assert labels == ["GeoWorld SFT+GRL", "Euclidean SFT (Exhaustive)"]
 
+    # An identity over a model without its geometry: a one-line RunError, no guessing.
     bare = RunDir(tmp_path / "bare")
     write_plan(bare, "cem", "sft", 3, CASE)
-    with pytest.raises(RunError, match="cannot tell the model geometry"):
+    with pytest.raises(RunError, match="lacks geometry.*rerun `geoworld plan"):
         build_report([bare])
 
 

@@ -2,9 +2,10 @@
 
 A plan stage wrote ``plans.parquet`` (one row per episode: episode_id, video_id, task_id,
 horizon, pred, gt, energy_pred, energy_gt) and ``summary.json``, whose ``identity``
-(``evaluation/identity.py``) says what it is: method, checkpoint, horizon, task restriction,
-prior, seeds, geometry, objective. Summaries written before ``identity`` existed are read
-through their stage name ``plan.<method>-<checkpoint>-T<h>`` instead (a fallback only).
+(``evaluation/identity.py``) says what it is: method, checkpoint, horizon, split, task
+restriction, prior, tag, seeds, geometry, objective. Rows are built from those fields only;
+stage keys and folder names are never parsed. A summary without an identity (written before
+identities existed) is a one-line RunError telling the user to rerun ``geoworld plan``.
 
 Row labels follow the paper: the run's model geometry names the model ("GeoWorld" for the
 Poincaré ball, "Euclidean" for the V-JEPA 2 baseline), checkpoint ``sft`` is "SFT" and ``grl``
@@ -12,14 +13,12 @@ is "SFT+GRL" (GRL starts from the SFT checkpoint). Model-free baselines are "Ran
 "Retrieval", "Oracle"; a non-CEM method that uses a checkpoint carries both, e.g.
 "GeoWorld SFT (Exhaustive)"; a plan restricted to the episode's task actions adds "task", one
 scored with the step prior adds "prior", e.g. "GeoWorld SFT (task, prior)"; the paper's
-objective (``objective = "paper"``) adds "paper".
+objective (``objective = "paper"``) adds "paper"; a ``--tag`` is appended in braces.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,18 +26,9 @@ from typing import Any
 import numpy as np
 
 from geoworld_cli.errors import DataError, RunError
+from geoworld_cli.evaluation.identity import read_identity
 from geoworld_cli.run.artifacts import MODEL_FILE
 from geoworld_cli.run.rundir import RunDir
-
-#: ``plan.<method>-<checkpoint>-T<h>``; method and checkpoint are lower-case words; a method
-#: ending in ``_task`` had its candidates restricted to the episode's task, one ending in
-#: ``_prior`` (after any ``_task``) scored its plans with a step-transition prior.
-PLAN_KEY = re.compile(r"^plan\.(?P<method>[a-z0-9_]+)-(?P<checkpoint>[a-z0-9_]+)-T(?P<h>\d+)$")
-
-#: The model file the sft and grl stages write (``training/trainer.py`` MODEL_FILE).
-
-TASK_SUFFIX = "_task"
-PRIOR_SUFFIX = "_prior"
 
 PLAN_COLUMNS = ("episode_id", "task_id", "horizon", "pred", "gt", "energy_pred", "energy_gt")
 METRICS = ("sr", "macc", "miou")
@@ -81,11 +71,32 @@ class PlanSet:
     method: str
     checkpoint: str  # "sft" | "grl" | "none"
     horizon: int
-    folder: Path  # RUN/plans/<method>-<checkpoint>-T<h>
+    folder: Path  # the stage's out_dir, e.g. RUN/plans/<method>-<checkpoint>-T<h>
     geometry: str | None = None  # "hyperbolic" | "euclidean" | None (no model involved)
-    restricted: bool = False  # candidates restricted to the episode's task (label "<m>_task")
-    prior: bool = False  # CEM score with the step prior (label "<m>_prior" / "<m>_task_prior")
-    identity: dict[str, Any] = field(default_factory=dict)  # summary.json "identity" ({} if old)
+    restricted: bool = False  # candidates restricted to the episode's task
+    prior: bool = False  # CEM score with the step prior
+    identity: dict[str, Any] = field(default_factory=dict)  # summary.json "identity"
+
+    @classmethod
+    def from_identity(cls, run: RunDir, key: str, folder: Path, ident: dict[str, Any]) -> PlanSet:
+        """The plan set that ``ident`` (a checked ``identity``, ``read_identity``) describes."""
+        uses_model = ident["checkpoint"] != "none"
+        return cls(
+            run=run,
+            key=key,
+            method=ident["method"],
+            checkpoint=ident["checkpoint"],
+            horizon=ident["horizon"],
+            folder=folder,
+            geometry=ident.get("geometry") if uses_model else None,
+            restricted=ident["restrict_to_task"],
+            prior=float(ident["prior_weight"]) > 0,
+            identity=ident,
+        )
+
+    @property
+    def tag(self) -> str:
+        return str(self.identity.get("tag") or "")
 
     @property
     def objective(self) -> str | None:
@@ -146,118 +157,36 @@ def run_name(run: RunDir) -> str:
     return run.root.name or str(run.root)
 
 
-def _summary(folder: Path) -> dict[str, Any]:
-    path = folder / "summary.json"
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DataError(path, None, f"not valid JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise DataError(path, None, "expected a JSON object")
-    return data
-
-
 def find_plan_sets(run: RunDir, split: str = "test") -> list[PlanSet]:
     """The completed plan stages of ``split`` recorded in ``run``'s manifest, in key order.
 
-    What each stage is comes from its summary's ``identity`` (the stage name is parsed only for
-    summaries that lack it). A stage that failed or is still running is left out (its plans are
-    incomplete); a completed stage whose plans.parquet has gone missing is a RunError.
+    What each stage is comes from its summary's ``identity`` (``read_identity``: a RunError
+    naming the stage when it has none). A stage that failed or is still running is left out
+    (its plans are incomplete); a completed stage whose plans.parquet has gone missing is a
+    RunError.
     """
     found = []
     for key, rec in sorted(run.read_manifest()["stages"].items()):
         if not key.startswith("plan.") or rec.get("status") != "done":
             continue
         folder = run.path(rec.get("out_dir") or f"plans/{key[len('plan.') :]}")
-        ident = _summary(folder).get("identity")
-        if isinstance(ident, dict) and ident.get("split", "test") != split:
+        plans = folder / "plans.parquet"
+        if not plans.is_file() and not (folder / "summary.json").is_file():
+            raise _missing_plans(run, key, plans)  # the whole folder is gone
+        ident = read_identity(run, key, folder)
+        if ident["split"] != split:
             continue
-        if isinstance(ident, dict) and ident.get("method"):
-            ps = PlanSet(
-                run=run,
-                key=key,
-                method=str(ident["method"]),
-                checkpoint=str(ident.get("checkpoint") or "none"),
-                horizon=int(ident["horizon"]),
-                folder=folder,
-                geometry=ident.get("geometry"),
-                restricted=bool(ident.get("restrict_to_task")),
-                prior=float(ident.get("prior_weight") or 0.0) > 0,
-                identity=ident,
-            )
-        else:
-            m = PLAN_KEY.match(key)
-            if m is None or split != "test":  # summaries without identity are test plans
-                continue
-            method = m["method"]
-            prior = method.endswith(PRIOR_SUFFIX)
-            if prior:
-                method = method[: -len(PRIOR_SUFFIX)]
-            restricted = method.endswith(TASK_SUFFIX)
-            ps = PlanSet(
-                run=run,
-                key=key,
-                method=method[: -len(TASK_SUFFIX)] if restricted else method,
-                checkpoint=m["checkpoint"],
-                horizon=int(m["h"]),
-                folder=folder,
-                restricted=restricted,
-                prior=prior,
-            )
-        if not ps.plans_path.is_file():
-            raise RunError(
-                f"{run.manifest_path}: stage '{key}' is recorded as done but {ps.plans_path} is "
-                f"missing; rerun `geoworld plan --run {run.root} --force`"
-            )
-        found.append(ps)
+        if not plans.is_file():
+            raise _missing_plans(run, key, plans)
+        found.append(PlanSet.from_identity(run, key, folder, ident))
     return found
 
 
-def run_geometry(run: RunDir, plan_set: PlanSet | None = None) -> str:
-    """The model geometry of a run: "hyperbolic" or "euclidean".
-
-    Looked up, cheapest first, in the plan's ``summary.json`` (key ``geometry``), the plan
-    stage's recorded config, the recorded config of the run's sft/grl stage (also through
-    ``--from`` sources), and finally the checkpoint itself.
-    """
-    candidates: list[tuple[str, Any]] = []
-    if plan_set is not None:
-        summary = plan_set.folder / "summary.json"
-        if summary.is_file():
-            try:
-                candidates.append((str(summary), json.loads(summary.read_text()).get("geometry")))
-            except (json.JSONDecodeError, AttributeError) as e:
-                raise DataError(summary, None, f"not a JSON object ({e})") from e
-        rec = run.record(plan_set.key) or {}
-        candidates.append((f"manifest {plan_set.key}", _config_geometry(rec.get("config"))))
-    for stage in ("grl", "sft"):
-        try:
-            owner = run.find(stage)
-        except RunError:
-            continue
-        rec = owner.record(stage) or {}
-        candidates.append((f"{owner.manifest_path} [{stage}]", _config_geometry(rec.get("config"))))
-    for where, value in candidates:
-        if value is None:
-            continue
-        if value not in GEOMETRY_NAMES:
-            raise DataError(
-                where, "geometry", f"got {value!r}, expected 'hyperbolic' or 'euclidean'"
-            )
-        return value
-    return _checkpoint_geometry(run)
-
-
-def _config_geometry(config: Any) -> Any:
-    """``geometry`` of a recorded stage config, at the top level or under ``model``."""
-    if not isinstance(config, dict):
-        return None
-    if config.get("geometry") is not None:
-        return config["geometry"]
-    model = config.get("model")
-    return model.get("geometry") if isinstance(model, dict) else None
+def _missing_plans(run: RunDir, key: str, plans: Path) -> RunError:
+    return RunError(
+        f"{run.manifest_path}: stage '{key}' is recorded as done but {plans} is missing; "
+        f"rerun `geoworld plan --run {run.root} --force`"
+    )
 
 
 def checkpoint_path(run: RunDir, stage: str) -> Path | None:
@@ -269,19 +198,6 @@ def checkpoint_path(run: RunDir, stage: str) -> Path | None:
         return None
     path = owner.path(stage, MODEL_FILE)
     return path if path.is_file() else None
-
-
-def _checkpoint_geometry(run: RunDir) -> str:
-    from geoworld_cli.models.checkpoint import read_model_config
-
-    for stage in ("grl", "sft"):
-        path = checkpoint_path(run, stage)
-        if path is not None:
-            return read_model_config(path).geometry  # reads the header only
-    raise RunError(
-        f"cannot tell the model geometry of run {run.root}: no sft/grl stage records a "
-        "'geometry' and no checkpoint was found; train the model in this run (or --from)"
-    )
 
 
 def row_label(
@@ -323,10 +239,8 @@ def build_rows(runs: list[RunDir], split: str = "test") -> list[Row]:
     rows: dict[tuple, Row] = {}
     for run_index, run in enumerate(runs):
         for ps in find_plan_sets(run, split):
-            if ps.uses_model and ps.geometry is None:
-                ps.geometry = run_geometry(run, ps)
             parts = (ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior, ps.objective)
-            tag = str(ps.identity.get("tag") or "")
+            tag = ps.tag
             label = row_label(*parts[:5], objective=ps.objective)
             row = rows.setdefault(
                 (run_index, *parts, tag),

@@ -56,7 +56,6 @@ from geoworld_cli.evaluation.gather import (
     find_plan_sets,
     load_plans,
     row_label,
-    run_geometry,
     run_name,
 )
 from geoworld_cli.evaluation.render import render_markdown
@@ -79,7 +78,6 @@ __all__ = [
     "render_markdown",
     "resolve_selector",
     "row_label",
-    "run_geometry",
     "run_name",
 ]
 

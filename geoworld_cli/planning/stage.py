@@ -1,0 +1,269 @@
+"""The ``plan`` stage: plans for every episode of a split, per method, checkpoint and horizon.
+
+Each (method, checkpoint, horizon) is its own stage, key ``plan.<label>-<checkpoint>-T<h>``
+(``PlanConfig.stage_key``), writing ``RUN/plans/<label>-<checkpoint>-T<h>/``:
+
+- ``plans.parquet``: one row per episode (columns in ``plans_file.py``).
+- ``summary.json``: counts, timings (``episodes_per_s`` counts the planner's time only: not
+  loading, encoding or the ground truth's energy), SR/mAcc/mIoU, energies, model geometry, and
+  ``identity``: what the stage is, as data (``evaluation/identity.py``; ``evaluate`` reads it).
+
+``label`` is the method, with ``_task`` appended when candidates are restricted to the
+episode's task and then ``_prior`` when CEM adds a step-transition prior to its score
+(``prior_weight`` > 0; e.g. ``cem_task_prior``), each reported separately. The planners are
+built by the registry (``registry.py``): those with ``uses_model`` (cem, exhaustive) search a
+world model (checkpoint ``sft`` or ``grl``: ``RUN/<checkpoint>/model.safetensors`` of the run
+where that stage completed, this one or ``--from``; ``models.py``); ``random``, ``retrieval``
+and ``oracle`` use none (checkpoint ``none``). Features come from the completed ``extract``;
+episodes and task candidates from ``episodes.py``.
+
+Step prior (cem only, off by default): with ``prior_weight`` w > 0, CEM minimises
+``energy + w * prior.cost(sequence)`` where the prior is a first-order Markov chain over step
+labels fitted on the *train* split's videos only (``prior.py``; Laplace pseudo-count
+``prior_smoothing``, start distribution ``prior_start``). ``energy_pred`` stays the model's
+terminal energy; ``summary.json`` records the weight and the fitted prior (key ``prior``).
+
+Only fields that change the plans enter the stage's config hash: ``max_batch``, ``device``,
+``sharing`` and ``episode_block`` are performance knobs (recorded in ``summary.json``); they
+change plans at most through float rounding (a near-tie resolved the other way).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from geoworld_cli.device import resolve_device
+from geoworld_cli.errors import DataError
+from geoworld_cli.planning.config import PERFORMANCE_FIELDS, PlanConfig
+from geoworld_cli.planning.episodes import episodes_for, task_vocabulary, validation_dataset
+from geoworld_cli.planning.models import ModelStates, check_model, checkpoint_path, load_model
+from geoworld_cli.planning.plans_file import PLANS_FILE, read_plans, write_plans
+from geoworld_cli.planning.registry import PlannerContext, PlannerSpec, planner_spec
+from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
+from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
+
+
+@dataclass
+class PlanSetResult:
+    """One (method, checkpoint, horizon) stage: its key, folder, whether it was skipped, and the
+    content of its summary.json."""
+
+    key: str
+    horizon: int
+    out_dir: Path
+    skipped: bool
+    summary: dict[str, Any]
+
+    @property
+    def plans_path(self) -> Path:
+        return self.out_dir / PLANS_FILE
+
+
+@dataclass
+class PlanResult:
+    sets: list[PlanSetResult]
+
+
+Progress = Callable[[str, int, int], None]
+
+
+def run_plan(
+    run: RunDir, cfg: PlanConfig, force: bool = False, progress: Progress | None = None
+) -> PlanResult:
+    """Plan every episode of ``cfg.split`` for each horizon; one stage per horizon.
+
+    ``progress(key, done, total)`` is called after each block of episodes.
+    """
+    from geoworld_cli.evaluation.identity import plan_identity
+
+    cfg.validate()
+    spec = planner_spec(cfg.method)
+    extract_dir = run.find("extract").path("extract")
+    inputs: dict[str, Path] = {"extract": extract_dir}
+    if spec.uses_model:
+        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
+    if spec.inputs is not None:
+        inputs.update(spec.inputs(extract_dir))
+    sets = []
+    for h in cfg.horizons:
+        key = cfg.stage_key(h)
+        out_dir = f"plans/{cfg.stage_name(h)}"
+
+        def body(ctx, h=h, key=key) -> dict[str, Any]:
+            identity = plan_identity(run, cfg, h)  # what the stage is (summary.json "identity")
+            return _plan_horizon(ctx.out, cfg, spec, h, key, inputs, progress, identity)
+
+        outcome = execute_stage(
+            run, key, cfg.stage_config(h), inputs, body, force=force, out_dir=out_dir
+        )
+        summary = outcome.result
+        sets.append(PlanSetResult(key, h, run.path(out_dir), outcome.skipped, summary))
+    return PlanResult(sets)
+
+
+def planner_context(
+    cfg: PlanConfig, spec: PlannerSpec, horizon: int, store, ds, inputs: dict[str, Path]
+) -> PlannerContext:
+    """The builder's context: the candidate mask and, for a model planner, the loaded and
+    checked model, its states and the model's summary fields."""
+    num_actions = len(ds.vocabulary)
+    ctx = PlannerContext(cfg, horizon, store, ds, inputs, num_actions)
+    ctx.info["num_actions"] = num_actions
+    if cfg.restrict_to_task:
+        vocab = task_vocabulary(ds)
+
+        def mask(episodes: Sequence) -> Tensor:
+            return task_mask([e.task_id for e in episodes], lambda t: vocab[t], num_actions)
+
+        ctx.mask = mask
+    if spec.uses_model:
+        device = resolve_device(cfg.device)
+        path = inputs["checkpoint"]
+        ctx.model = load_model(path, device)
+        check_model(ctx.model, path, store, num_actions, horizon)
+        ctx.states = ModelStates(ctx.model, store, device, cfg.goal_projection)
+        ctx.info["geometry"] = ctx.model.config.geometry
+        ctx.info["model_preset"] = getattr(ctx.model.config, "preset", None)
+        ctx.info["checkpoint_path"] = str(path)
+    return ctx
+
+
+def _plan_horizon(
+    out: Path,
+    cfg: PlanConfig,
+    spec: PlannerSpec,
+    horizon: int,
+    key: str,
+    inputs: dict[str, Path],
+    progress: Progress | None,
+    identity: dict[str, Any],
+) -> dict[str, Any]:
+    from geoworld_cli.data.features import FeatureStore
+
+    t_start = time.perf_counter()
+    store = FeatureStore.open(inputs["extract"])
+    ds = store.dataset()
+    if cfg.split == "val":
+        ds = validation_dataset(ds, cfg, inputs.get("checkpoint"))
+    episodes, dropped = episodes_for(store, ds, horizon, cfg.convention, cfg.split)
+    if not episodes:
+        raise DataError(
+            store.root,
+            None,
+            f"no '{cfg.split}' episode of horizon {horizon} has features "
+            f"({dropped} dropped for missing features); check the split and extract",
+        )
+    ctx = planner_context(cfg, spec, horizon, store, ds, inputs)
+    planner = spec.build(ctx)
+    model, states, info = ctx.model, ctx.states, ctx.info
+    if hasattr(planner, "check"):
+        planner.check(horizon, episodes)
+    t_setup = time.perf_counter() - t_start
+
+    preds, energies, energies_gt = [], [], []
+    extras: dict[str, list[Tensor]] = {}
+    t0 = time.perf_counter()
+    plan_s = 0.0
+    for lo in range(0, len(episodes), cfg.episode_block):
+        block = episodes[lo : lo + cfg.episode_block]
+        tp = time.perf_counter()
+        plans: Plans = planner.plan(block)
+        plan_s += time.perf_counter() - tp
+        preds.append(plans.actions.cpu())
+        if plans.energy is not None:
+            energies.append(plans.energy.cpu())
+        for name, col in plans.extra.items():
+            extras.setdefault(name, []).append(torch.as_tensor(col).cpu())
+        if model is not None:
+            s1, goal = states(block)
+            gt = torch.tensor([list(e.actions) for e in block], dtype=torch.int64)
+            energies_gt.append(terminal_energy(model, s1, gt.to(s1.device), goal, cfg.max_batch))
+        if progress is not None:
+            progress(key, min(len(episodes), lo + len(block)), len(episodes))
+    elapsed = time.perf_counter() - t0
+
+    pred = torch.cat(preds)
+    gt = torch.tensor([list(e.actions) for e in episodes], dtype=torch.int64)
+    e_pred = torch.cat(energies) if energies else None
+    e_gt = torch.cat(energies_gt) if energies_gt else None
+    extra = {name: torch.cat(cols) for name, cols in extras.items()}
+    finished = spec.finish(planner, extra) if spec.finish is not None else {}
+    meta = {"stage": key, "config": cfg.stage_config(horizon), "identity": identity, **info}
+    write_plans(out / PLANS_FILE, episodes, pred, gt, e_pred, e_gt, extra, meta)
+
+    summary: dict[str, Any] = {
+        "stage": key,
+        "method": cfg.method,
+        "label": cfg.label,
+        "checkpoint": cfg.checkpoint,
+        "horizon": horizon,
+        "split": cfg.split,
+        "restrict_to_task": cfg.restrict_to_task,
+        "prior_weight": cfg.prior_weight if cfg.uses_prior else 0.0,
+        "episodes": len(episodes),
+        "dropped_episodes": dropped,
+        "elapsed_s": round(elapsed, 4),
+        "setup_s": round(t_setup, 4),
+        "plan_s": round(plan_s, 4),
+        "episodes_per_s": len(episodes) / plan_s if plan_s > 0 else None,
+        "config": cfg.stage_config(horizon),
+        "performance": {k: getattr(cfg, k) for k in PERFORMANCE_FIELDS},
+        **info,
+        "identity": identity,
+    }
+    summary["metrics"] = quick_metrics(pred, gt)
+    if e_pred is not None:
+        summary["energy_pred_mean"] = float(e_pred.double().mean())
+    if e_gt is not None:
+        summary["energy_gt_mean"] = float(e_gt.double().mean())
+    if e_pred is not None and e_gt is not None:
+        summary["pred_energy_le_gt"] = float((e_pred <= e_gt).double().mean())
+    if hasattr(planner, "evaluated"):
+        summary["model_steps"] = int(planner.evaluated)
+    summary.update(finished)
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def quick_metrics(pred: Tensor, gt: Tensor) -> dict[str, float] | None:
+    """SR / mAcc / mIoU (percent, default conventions) when ``evaluation.metrics`` exists."""
+    try:
+        from geoworld_cli.evaluation.metrics import plan_metrics
+    except ImportError:
+        return None
+    return plan_metrics(pred.numpy(), gt.numpy())
+
+
+def search_gap_report(run: RunDir, checkpoint: str, horizon: int, task: bool = False):
+    """Search gap of CEM against exhaustive search for one checkpoint and horizon, from their
+    test plans (no tag) in ``run`` (None unless both completed). See ``exhaustive.search_gap``."""
+    from geoworld_cli.planning.exhaustive import search_gap
+
+    paths = {}
+    for method in ("cem", "exhaustive"):
+        cfg = PlanConfig(method=method, checkpoint=checkpoint, restrict_to_task=task)
+        key = cfg.stage_key(horizon)
+        rec = run.record(key)
+        if not rec or rec.get("status") != "done":
+            return None
+        paths[method] = run.path(rec.get("out_dir", f"plans/{cfg.stage_name(horizon)}"), PLANS_FILE)
+    cem, exact = read_plans(paths["cem"]), read_plans(paths["exhaustive"])
+    order = {eid: i for i, eid in enumerate(exact["episode_id"])}
+    if set(order) != set(cem["episode_id"]):
+        return None  # planned on different episode sets (e.g. a changed extract)
+    idx = [order[eid] for eid in cem["episode_id"]]
+    gap = search_gap(
+        torch.tensor(cem["energy_pred"], dtype=torch.float64),
+        torch.tensor([exact["energy_pred"][i] for i in idx], dtype=torch.float64),
+        torch.tensor(cem["pred"]),
+        torch.tensor([exact["pred"][i] for i in idx]),
+    )
+    gap.update({"checkpoint": checkpoint, "horizon": horizon, "task": task})
+    return gap

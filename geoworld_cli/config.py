@@ -173,3 +173,24 @@ def check_between(value: Any, key: str, low: float, high: float, what: str = "")
 def check_seed(value: Any, key: str = "seed") -> None:
     """A seed is an integer in ``0..MAX_SEED``."""
     check(0 <= value <= MAX_SEED, key, value, f"an integer in [0, {MAX_SEED}]")
+
+
+def setting(default: Any = None, help: str = "", *, flags: tuple[str, ...] = (), cli: bool = True):
+    """A config field that is also a command-line option (``cli/options.py``): its default, its
+    ``--help`` text and, where the option is not ``--<field-name>``, its flags, e.g.
+    ``horizons: list[int] = setting([3], "Plan length T.", flags=("--horizon", "-T"))``.
+
+    A list default is copied for every instance. ``cli=False`` keeps a field out of the command
+    line (recipe-only); a field declared without ``setting`` is recipe-only too.
+    """
+    metadata = {"help": help, "flags": tuple(flags), "cli": cli}
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def setting_of(cls: type, name: str, default: Any):
+    """Field ``name`` of config part ``cls`` (its help and flags) with another default: how a
+    stage keeps a shared setting's meaning and changes only its value (e.g. GRL's ``lr``)."""
+    base = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return dataclasses.field(default=default, metadata=base.metadata)

@@ -10,24 +10,21 @@ model config comes from that checkpoint. Writes ``RUN/grl/`` like ``sft`` writes
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
-from geoworld_cli.config import check, check_between
-from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.errors import RunError
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
-from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, grl_terms
+from geoworld_cli.training.config import GRLConfig
+from geoworld_cli.training.losses import Batch, LossTerms, grl_terms
 from geoworld_cli.training.objectives import (
-    ObjectiveName,
-    anti_collapse_for,
     check_objective,
     freeze_for_grl,
 )
-from geoworld_cli.training.settings import settings_from, validate_common
+from geoworld_cli.training.settings import settings_from
 from geoworld_cli.training.trainer import (
     MODEL_FILE,
     DistContext,
@@ -41,85 +38,6 @@ from geoworld_cli.training.trainer import (
 )
 
 STAGE = "grl"
-
-
-@dataclass
-class GRLConfig:
-    """Settings of ``geoworld grl`` (recipe table ``[grl]``).
-
-    Objective: ``objective`` "paper" (predictor only, non-contrastive) or "anticollapse"
-    (``training/objectives.py``); None = the objective the SFT checkpoint was trained with.
-    Loss: discount ``gamma``, triangle weight ``beta``, ``triangle`` = "slack" (geodesic slack,
-    the default) or "hinge" (the paper's literal form, identically 0 for a metric; kept for the
-    ablation); anti-collapse terms as in SFT; ``negatives`` corrupted action sequences per
-    episode weighed by ``negative_weight`` in a sequence-level InfoNCE on the final energy
-    (``training/sequence_contrast.py``; 0 = off, and 0 under objective "paper"). Data:
-    episodes of ``min_horizon..horizon`` steps.
-    The optimiser/schedule/loop fields mean what they mean for :class:`SFTConfig`.
-    """
-
-    objective: ObjectiveName | None = None
-    gamma: float = 0.99
-    beta: float = 0.1
-    triangle: Literal["slack", "hinge"] = "slack"
-    horizon: int = 6
-    min_horizon: int = 1
-    negatives: int = 0
-    negative_weight: float = 1.0
-    predictive_weight: float | None = None
-    instance_weight: float | None = None
-    temperature: float = AntiCollapse.temperature
-    variance_weight: float | None = None
-    variance_floor: float = AntiCollapse.variance_floor
-    lr: float = 2e-4
-    start_lr: float = 5e-5
-    final_lr: float = 0.0
-    warmup_steps: int = 50
-    constant_steps: int = 400
-    decay_steps: int = 100
-    batch_size: int = 64
-    max_steps: int | None = None
-    seed: int = 0
-    val_seed: int = 0
-    val_fraction: float = 0.1
-    checkpoint_every: int = 200
-    log_every: int = 10
-    weight_decay: float = 0.04
-    grad_clip: float = 1.0
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: bool = False
-    nonfinite_retries: int = 0
-
-    def validate(self) -> None:
-        if self.objective is not None:
-            check_objective(self.objective)
-        validate_common(self)
-        check(0 < self.gamma <= 1, "gamma", self.gamma, "a number in (0, 1]")
-        check(self.beta >= 0, "beta", self.beta, "a number >= 0")
-        check(self.horizon >= 1, "horizon", self.horizon, "an integer >= 1")
-        check_between(self.beta, "beta", 0.0, 1e6)
-        check_between(self.horizon, "horizon", 1, 4096)
-        check(
-            1 <= self.min_horizon <= self.horizon,
-            "min_horizon",
-            self.min_horizon,
-            f"an integer in [1, horizon = {self.horizon}]",
-        )
-        check_between(self.negatives, "negatives", 0, 1024)
-        check_between(self.negative_weight, "negative_weight", 0.0, 1e6)
-        self.anti_collapse(self.objective or "anticollapse")
-        self.check_objective(self.objective)
-
-    def check_objective(self, objective: str | None) -> None:
-        """The paper's GRL is non-contrastive: no sequence negatives under it."""
-        if objective == "paper" and self.negatives > 0 and self.negative_weight > 0:
-            raise ConfigError(
-                f"invalid negatives = {self.negatives} with objective 'paper': the paper's GRL "
-                "is non-contrastive; use --negatives 0 or --objective anticollapse"
-            )
-
-    def anti_collapse(self, objective: str) -> AntiCollapse:
-        return anti_collapse_for(self, objective)
 
 
 class GRLResult(TrainingStageResult):

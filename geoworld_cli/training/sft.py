@@ -11,23 +11,19 @@ A run killed at any point resumes from its last checkpoint when rerun with the s
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
-from geoworld_cli.config import check, check_between
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
+from geoworld_cli.training.config import SFTConfig
 from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, sft_loss, sft_terms
 from geoworld_cli.training.objectives import (
-    ObjectiveName,
-    anti_collapse_for,
-    check_objective,
     model_overrides,
 )
-from geoworld_cli.training.settings import settings_from, validate_common
+from geoworld_cli.training.settings import settings_from
 from geoworld_cli.training.trainer import (
     DistContext,
     Trainer,
@@ -40,83 +36,6 @@ from geoworld_cli.training.trainer import (
 )
 
 STAGE = "sft"
-
-
-@dataclass
-class SFTConfig:
-    """Settings of ``geoworld sft`` (recipe table ``[sft]``).
-
-    Objective: ``objective`` = "paper" (the default: the paper's fixed exp₀ projection,
-    non-contrastive; it planned better on validation episodes, docs/RESULTS.md) or
-    "anticollapse" (trainable projection + InfoNCE terms); see ``training/objectives.py``.
-    Model: ``geometry``, ``preset`` and the optional overrides ``curvature`` (initial c),
-    ``learn_curvature``, ``ema_decay``, ``dropout`` (None keeps the preset's value).
-    Loss: ``lam`` weighs teacher forcing against the 2-step rollout; ``predictive_weight``,
-    ``instance_weight``, ``temperature``, ``variance_weight``, ``variance_floor`` are the
-    anti-collapse terms (``training/losses.py`` ``AntiCollapse``; None = the objective's value).
-    Data: ``window`` steps per sampled window; ``val_fraction`` of the training videos (by
-    video, seeded by ``val_seed``, not by ``seed``: runs of every seed hold out the same videos,
-    which ``geoworld plan --split val`` plans) is held out for validation.
-    Optimiser: AdamW with ``weight_decay`` (not on biases, norms, log c, log α), gradient-norm
-    clip ``grad_clip`` (0 = off), learning rate ``start_lr`` → ``lr`` over ``warmup_steps``,
-    ``constant_steps`` at ``lr``, ``decay_steps`` down to ``final_lr``; ``max_steps`` rescales
-    the three phases to that many steps. ``batch_size`` is the global batch (all processes).
-    Loop: checkpoint every ``checkpoint_every`` steps, a metrics line every ``log_every``;
-    ``nonfinite_retries`` restarts from the last checkpoint after a NaN/inf before giving up;
-    ``device`` auto/cpu/cuda; ``amp`` = bf16 autocast of the loss on CUDA (the geometry
-    disables it for its maps and distances, which stay float32).
-    """
-
-    objective: ObjectiveName = "paper"
-    geometry: Literal["hyperbolic", "euclidean"] = "hyperbolic"
-    preset: Literal["tiny", "small", "base", "paper"] = "small"
-    curvature: float | None = None
-    learn_curvature: bool | None = None
-    ema_decay: float | None = None
-    dropout: float | None = None
-    lam: float = 0.5
-    predictive_weight: float | None = None
-    instance_weight: float | None = None
-    temperature: float = AntiCollapse.temperature
-    variance_weight: float | None = None
-    variance_floor: float = AntiCollapse.variance_floor
-    window: int = 8
-    lr: float = 4.25e-4
-    start_lr: float = 7.5e-5
-    final_lr: float = 0.0
-    warmup_steps: int = 100
-    constant_steps: int = 1800
-    decay_steps: int = 100
-    batch_size: int = 64
-    max_steps: int | None = None
-    seed: int = 0
-    val_seed: int = 0
-    val_fraction: float = 0.1
-    checkpoint_every: int = 200
-    log_every: int = 10
-    weight_decay: float = 0.04
-    grad_clip: float = 1.0
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: bool = False
-    nonfinite_retries: int = 0
-
-    def validate(self) -> None:
-        check_objective(self.objective)
-        validate_common(self)
-        check(0 <= self.lam <= 1, "lam", self.lam, "a number in [0, 1]")
-        check(self.window >= 1, "window", self.window, "an integer >= 1")
-        check_between(self.window, "window", 1, 4096)
-        if self.curvature is not None:
-            check(self.curvature > 0, "curvature", self.curvature, "a positive number")
-            check_between(self.curvature, "curvature", 0.0, 1e4)
-        for key in ("ema_decay", "dropout"):
-            value = getattr(self, key)
-            if value is not None:
-                check_between(value, key, 0.0, 1.0)
-        self.anti_collapse().validate()
-
-    def anti_collapse(self) -> AntiCollapse:
-        return anti_collapse_for(self, self.objective)
 
 
 class SFTResult(TrainingStageResult):

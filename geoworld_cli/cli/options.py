@@ -138,6 +138,11 @@ def _from_command_line(context: Any, name: str) -> bool:
     return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT", "PROMPT")
 
 
+def field_help(cls: type, name: str) -> str:
+    """The help text of field ``name`` of ``cls`` (for an option a command declares itself)."""
+    return {f.name: f for f in dataclasses.fields(cls)}[name].metadata["help"]
+
+
 def stage_config(cls: type, config: Path | None, section: str, given: Given) -> Any:
     """``cls`` from the recipe's ``[section]`` (``--config``) updated by the command line."""
     from geoworld_cli.config import build_config, load_recipe, recipe_section

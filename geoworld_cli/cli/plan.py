@@ -26,159 +26,36 @@ from geoworld_cli.cli.common import (
     open_run,
     print_json,
 )
+from geoworld_cli.cli.options import Given, config_options, field_help
+from geoworld_cli.planning.config import METHODS, PlanConfig
 
 
 def register(app: typer.Typer) -> None:
     app.command("plan")(plan)
 
 
-def _given(**values: Any) -> dict[str, Any]:
-    return {k: v for k, v in values.items() if v is not None}
+MethodOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--method", help=field_help(PlanConfig, "method"), metavar="<" + "|".join(METHODS) + ">"
+    ),
+]
 
 
 @handle_errors
+@config_options(PlanConfig, exclude=("method",))
 def plan(
     run: RunOpt = DEFAULT_RUN,
     from_run: FromOpt = None,
     config: ConfigOpt = None,
-    horizon: Annotated[
-        list[int] | None,
-        typer.Option("--horizon", "-T", help="Plan length T; repeat for several (-T 3 -T 4)."),
-    ] = None,
-    method: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--method",
-            help="cem (default), random, retrieval, oracle (synthetic data: the true world) or "
-            "exhaustive (all A^T sequences); repeat for several.",
-        ),
-    ] = None,
-    checkpoint: Annotated[
-        str | None,
-        typer.Option(
-            "--checkpoint",
-            help="Model of cem/exhaustive: sft (default) or grl. Baselines use none.",
-        ),
-    ] = None,
-    samples: Annotated[
-        int | None, typer.Option("--samples", help="CEM samples N per iteration (800).")
-    ] = None,
-    elites: Annotated[int | None, typer.Option("--elites", help="CEM elites K (80).")] = None,
-    iterations: Annotated[
-        int | None, typer.Option("--iterations", help="CEM iterations I (10).")
-    ] = None,
-    smoothing: Annotated[
-        float | None,
-        typer.Option(
-            "--smoothing",
-            help="Laplace pseudo-count added to every candidate in the CEM refit (0.1).",
-        ),
-    ] = None,
-    alpha: Annotated[
-        float | None,
-        typer.Option("--alpha", help="CEM EMA weight of the old distribution, in [0, 1) (0)."),
-    ] = None,
-    restrict_to_task: Annotated[
-        bool | None,
-        typer.Option(
-            "--restrict-to-task/--all-actions",
-            help="Candidates = the episode's task steps (stage label gets '_task'); default all.",
-        ),
-    ] = None,
-    split: Annotated[
-        str | None,
-        typer.Option(
-            "--split",
-            help="Episodes to plan: test (the default), or val = the training videos that sft "
-            "and grl held out (choose every setting on val; plan test once, at the end).",
-        ),
-    ] = None,
-    val_fraction: Annotated[
-        float | None,
-        typer.Option("--val-fraction", help="With --split val: the training stages' value (0.1)."),
-    ] = None,
-    val_seed: Annotated[
-        int | None,
-        typer.Option("--val-seed", help="With --split val: the training stages' value (0)."),
-    ] = None,
-    tag: Annotated[
-        str | None,
-        typer.Option(
-            "--tag",
-            help="Suffix of the stage names (letters, digits, _), so that variants of one "
-            "method, e.g. several --prior-weight values, are kept side by side.",
-        ),
-    ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Seed of CEM and random (0).")] = None,
-    max_batch: Annotated[
-        int | None,
-        typer.Option("--max-batch", help="Most sequences rolled out at once (memory bound)."),
-    ] = None,
-    convention: Annotated[
-        str | None,
-        typer.Option("--convention", help="Episode convention: pdpp, p3iv, schema or plain."),
-    ] = None,
-    device: Annotated[
-        str | None, typer.Option("--device", help="Torch device of the model (cpu, cuda).")
-    ] = None,
-    sharing: Annotated[
-        str | None,
-        typer.Option(
-            "--sharing",
-            help="Rollout sharing: tree (one step per distinct prefix), dedup or none.",
-        ),
-    ] = None,
-    retrieval_metric: Annotated[
-        str | None,
-        typer.Option("--retrieval-metric", help="Retrieval distance: cosine (default) or l2."),
-    ] = None,
-    exhaustive_limit: Annotated[
-        int | None,
-        typer.Option("--exhaustive-limit", help="Largest A^T exhaustive search accepts."),
-    ] = None,
-    goal_projection: Annotated[
-        str | None,
-        typer.Option("--goal-projection", help="Goal encoding: target (EMA, default) or online."),
-    ] = None,
-    precision: Annotated[
-        str | None,
-        typer.Option(
-            "--precision",
-            help="CEM search rollouts in float32 (default) or bfloat16 (autocast; ~2x faster on "
-            "CPUs with AMX; written energies stay float32).",
-        ),
-    ] = None,
-    prior_weight: Annotated[
-        float | None,
-        typer.Option(
-            "--prior-weight",
-            help="cem only: weight w of a step-transition prior in the CEM score, energy + w * "
-            "(mean -log p per step) under a first-order Markov chain fitted on the train split's "
-            "videos; separates step orders that reach the same goal. 0 (default) = off; > 0 "
-            "labels the stage 'cem_prior' (its own folder).",
-        ),
-    ] = None,
-    prior_smoothing: Annotated[
-        float | None,
-        typer.Option(
-            "--prior-smoothing",
-            help="Laplace pseudo-count added to every start and transition count of the step "
-            "prior (1.0).",
-        ),
-    ] = None,
-    prior_start: Annotated[
-        str | None,
-        typer.Option(
-            "--prior-start",
-            help="Start distribution of the step prior: window (default; every step, since an "
-            "episode may start anywhere in a video) or video (first steps of the videos).",
-        ),
-    ] = None,
+    method: MethodOpt = None,
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")
     ] = True,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    *,
+    given: Given,
 ) -> None:
     """Plan every episode of a split with CEM on a trained world model, or a baseline.
 
@@ -187,7 +64,6 @@ def plan(
     plans for the same checkpoint and horizon exist.
     """
     from geoworld_cli.config import build_config, load_recipe, recipe_section
-    from geoworld_cli.planning.config import PlanConfig
     from geoworld_cli.planning.planner import run_plan, search_gap_report
 
     recipe = load_recipe(config)
@@ -210,40 +86,13 @@ def plan(
             and (uses_model or k != "checkpoint")
             and (prior_applies or k not in prior_keys)
         }
-        cfg = build_config(
-            PlanConfig,
-            values,
-            _given(
-                method=m,
-                horizons=horizon,
-                # with model-free methods only, a --checkpoint is a mistake: let it fail
-                checkpoint=checkpoint if uses_model or not any_model else None,
-                samples=samples,
-                elites=elites,
-                iterations=iterations,
-                smoothing=smoothing,
-                alpha=alpha,
-                restrict_to_task=restrict_to_task,
-                split=split,
-                val_fraction=val_fraction,
-                val_seed=val_seed,
-                tag=tag,
-                seed=seed,
-                max_batch=max_batch,
-                convention=convention,
-                device=device,
-                sharing=sharing,
-                retrieval_metric=retrieval_metric,
-                exhaustive_limit=exhaustive_limit,
-                goal_projection=goal_projection,
-                precision=precision,
-                prior_weight=prior_weight if prior_applies else None,
-                prior_smoothing=prior_smoothing if prior_applies else None,
-                prior_start=prior_start if prior_applies else None,
-            ),
-            source=source,
-            section="plan",
-        )
+        overrides = dict(given, method=m)
+        if not (uses_model or not any_model):  # with model-free methods only, let it fail
+            overrides.pop("checkpoint", None)
+        if not prior_applies:
+            for key in prior_keys:
+                overrides.pop(key, None)
+        cfg = build_config(PlanConfig, values, overrides, source=source, section="plan")
         configs.append(cfg)
     rd = open_run(run, from_run)
     results, gaps = [], []

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
-from geoworld_cli.config import check, check_between, check_seed
+from geoworld_cli.config import check, check_between, check_seed, setting
 
 Method = Literal["cem", "random", "retrieval", "oracle", "exhaustive"]
 MODEL_METHODS = ("cem", "exhaustive")
@@ -42,33 +42,81 @@ class PlanConfig:
     start distribution, "window" (step marginal) or "video" (first steps), see ``prior.py``.
     """
 
-    method: Method = "cem"
-    checkpoint: Literal["sft", "grl", "none"] | None = None
-    horizons: list[int] = field(default_factory=lambda: [3])
-    samples: int = 800
-    elites: int = 80
-    iterations: int = 10
-    smoothing: float = 0.1
-    alpha: float = 0.0
-    restrict_to_task: bool = False
-    split: str = "test"
-    seed: int = 0
-    val_fraction: float = 0.1
-    val_seed: int = 0
-    max_batch: int = 4096
-    convention: Literal["pdpp", "p3iv", "schema", "plain"] = "pdpp"
-    device: str = "cpu"
-    sharing: Literal["tree", "dedup", "none"] = "tree"
-    retrieval_metric: Literal["cosine", "l2"] = "cosine"
-    exhaustive_limit: int = 2_000_000
-    oracle_max_states: int = 2_000_000
-    goal_projection: Literal["target", "online"] = "target"
-    precision: Literal["float32", "bfloat16"] = "float32"
-    episode_block: int = 64
-    prior_weight: float = 0.0
-    prior_smoothing: float = 1.0
-    prior_start: Literal["window", "video"] = "window"
-    tag: str = ""
+    method: Method = setting(
+        "cem",
+        "cem (default), random, retrieval, oracle (synthetic data: the true world) or "
+        "exhaustive (all A^T sequences); repeat for several.",
+        flags=("--method",),
+    )
+    checkpoint: Literal["sft", "grl", "none"] | None = setting(
+        None, "Model of cem/exhaustive: sft (default) or grl. Baselines use none."
+    )
+    horizons: list[int] = setting(
+        [3], "Plan length T; repeat for several (-T 3 -T 4).", flags=("--horizon", "-T")
+    )
+    samples: int = setting(800, "CEM samples N per iteration.")
+    elites: int = setting(80, "CEM elites K.")
+    iterations: int = setting(10, "CEM iterations I.")
+    smoothing: float = setting(
+        0.1, "Laplace pseudo-count added to every candidate in the CEM refit."
+    )
+    alpha: float = setting(0.0, "CEM EMA weight of the old distribution, in [0, 1).")
+    restrict_to_task: bool = setting(
+        False,
+        "Candidates = the episode's task steps (stage label gets '_task'); default all.",
+        flags=("--restrict-to-task/--all-actions",),
+    )
+    split: str = setting(
+        "test",
+        "Episodes to plan: test (the default), or val = the training videos that sft and grl "
+        "held out (choose every setting on val; plan test once, at the end).",
+    )
+    seed: int = setting(0, "Seed of CEM and random.")
+    val_fraction: float = setting(0.1, "With --split val: the training stages' value.")
+    val_seed: int = setting(0, "With --split val: the training stages' value.")
+    max_batch: int = setting(4096, "Most sequences rolled out at once (memory bound).")
+    convention: Literal["pdpp", "p3iv", "schema", "plain"] = setting(
+        "pdpp", "Episode convention: pdpp, p3iv, schema or plain."
+    )
+    device: str = setting("cpu", "Torch device of the model (cpu, cuda).")
+    sharing: Literal["tree", "dedup", "none"] = setting(
+        "tree", "Rollout sharing: tree (one step per distinct prefix), dedup or none."
+    )
+    retrieval_metric: Literal["cosine", "l2"] = setting(
+        "cosine", "Retrieval distance: cosine (default) or l2."
+    )
+    exhaustive_limit: int = setting(2_000_000, "Largest A^T exhaustive search accepts.")
+    oracle_max_states: int = setting(2_000_000, "Largest BFS layer of the oracle.", cli=False)
+    goal_projection: Literal["target", "online"] = setting(
+        "target", "Goal encoding: target (EMA, default) or online."
+    )
+    precision: Literal["float32", "bfloat16"] = setting(
+        "float32",
+        "CEM search rollouts in float32 (default) or bfloat16 (autocast; ~2x faster on CPUs "
+        "with AMX; written energies stay float32).",
+    )
+    episode_block: int = setting(64, "Episodes planned per call.", cli=False)
+    prior_weight: float = setting(
+        0.0,
+        "cem only: weight w of a step-transition prior in the CEM score, energy + w * (mean "
+        "-log p per step) under a first-order Markov chain fitted on the train split's "
+        "videos; separates step orders that reach the same goal. 0 (default) = off; > 0 "
+        "labels the stage 'cem_prior' (its own folder).",
+    )
+    prior_smoothing: float = setting(
+        1.0,
+        "Laplace pseudo-count added to every start and transition count of the step prior.",
+    )
+    prior_start: Literal["window", "video"] = setting(
+        "window",
+        "Start distribution of the step prior: window (default; every step, since an episode "
+        "may start anywhere in a video) or video (first steps of the videos).",
+    )
+    tag: str = setting(
+        "",
+        "Suffix of the stage names (letters, digits, _), so that variants of one method, e.g. "
+        "several --prior-weight values, are kept side by side.",
+    )
 
     def __post_init__(self) -> None:
         if self.checkpoint is None:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import check, check_between, check_seed
+from geoworld_cli.config import check, check_between, check_seed, setting
 from geoworld_cli.errors import ConfigError
 
 DEFAULT_FRAMES = {"clip": 8, "image": 1}
@@ -32,32 +32,105 @@ class ExtractConfig:
     in both modes (its steps last about a second).
     """
 
-    dataset: Literal["crosstask", "coin", "synthetic"] = "synthetic"
-    data_root: Path | None = None
-    vocabulary: str | None = None
-    split: str | None = None
-    split_files: list[Path] | None = None
-    split_seed: int = 0
-    encoder: str | None = None
-    encoder_path: str | None = None
-    pooling: Literal["mean", "attentive"] = "mean"
-    pixels_dim: int = 256
-    pixels_size: int = 32
-    device: str = "cpu"
-    dtype: Literal["fp32", "bf16"] = "fp32"
-    obs: Literal["clip", "image"] = "clip"
-    frames: int | None = None
-    window: float | None = None
-    end_tolerance: float = 1.0
-    batch_size: int = 32
-    part_videos: int = 16
-    backend: Literal["auto", "decord", "pyav"] = "auto"
-    shard: str | None = None
+    dataset: Literal["crosstask", "coin", "synthetic"] = setting(
+        "synthetic", "Dataset kind: crosstask, coin or synthetic."
+    )
+    data_root: Path | None = setting(
+        None,
+        "Dataset folder (CrossTask: holds tasks_primary.txt and annotations/; COIN: holds "
+        "COIN.json; videos in videos/`<id>`.mp4|webm|mkv).",
+    )
+    vocabulary: str | None = setting(None, "CrossTask classes: merged (105) or task (133).")
+    split: str | None = setting(
+        None,
+        "Split: pdpp, official, val, random or none (default: pdpp, or random when the PDPP "
+        "split files are absent).",
+    )
+    split_files: list[Path] | None = setting(
+        None,
+        "Replace the PDPP lists: give TRAIN then TEST (or one file).",
+        flags=("--split-file",),
+    )
+    split_seed: int = setting(0, "Seed of the random split.")
+    encoder: str | None = setting(
+        None,
+        "Frozen encoder: pixels (weight-free baseline), efficientnet-lite0 (ImageNet, "
+        "offline; extra 'efficientnet'), vjepa2 (needs --encoder-path), or precomputed (no "
+        "video: import per-second features from --features-dir). Default: vjepa2 for "
+        "crosstask/coin, pixels for synthetic.",
+    )
+    encoder_path: str | None = setting(
+        None,
+        "vjepa2 weights: a local save_pretrained folder or a hub id such as "
+        "facebook/vjepa2-vitl-fpc64-256.",
+    )
+    pooling: Literal["mean", "attentive"] = setting(
+        "mean", "vjepa2 token pooling: mean, or attentive (needs a classifier checkpoint)."
+    )
+    pixels_dim: int = setting(256, "Feature size of the pixels encoder.", cli=False)
+    pixels_size: int = setting(32, "Frame size the pixels encoder resizes to.", cli=False)
+    device: str = setting("cpu", "cpu, cuda, cuda:N, mps or auto.")
+    dtype: Literal["fp32", "bf16"] = setting(
+        "fp32", "Encoder precision: fp32 or bf16 (efficientnet, vjepa2)."
+    )
+    obs: Literal["clip", "image"] = setting(
+        "clip",
+        "Observation mode: clip (a video clip per observation: visual planning) or image (a "
+        "frame at the step boundary, or a few around it: procedural planning).",
+    )
+    frames: int | None = setting(
+        None,
+        "Frames per observation, sampled uniformly in the window (default: 8 for clip, 1 for "
+        "image).",
+    )
+    window: float | None = setting(
+        None,
+        "Observation window in seconds: pre starts at the step's start, post ends at its end; "
+        "image mode: the spread of several frames (default: 3.0 clip, 2.0 image; 0.5 for "
+        "synthetic).",
+    )
+    end_tolerance: float = setting(
+        1.0,
+        "Seconds an annotated end may exceed the video's length (it is clamped); further is a "
+        "per-video failure.",
+    )
+    batch_size: int = setting(32, "Observations per encoder batch.")
+    part_videos: int = setting(
+        16, "Videos per Parquet part file: the unit of resume and of sharding."
+    )
+    backend: Literal["auto", "decord", "pyav"] = setting(
+        "auto",
+        "Video decoder: auto (decord, PyAV when decord cannot read a file), decord or pyav.",
+    )
+    shard: str | None = setting(
+        None,
+        "I/N: extract only shard I of N (parts k with k mod N = I) into the same run; the last "
+        "shard to finish merges. 'auto' reads torchrun's RANK/WORLD_SIZE.",
+    )
     # encoder = "precomputed" (geoworld_cli/features_import): per-second features from files
-    features_dir: Path | None = None
-    features_format: Literal["auto", "crosstask", "s3d", "generic"] = "auto"
-    feature_window: int = 3
-    feature_pooling: Literal["concat", "mean"] = "concat"
+    features_dir: Path | None = setting(
+        None,
+        "--encoder precomputed: folder of per-video feature files (<video_id>.npy, "
+        "<task>_<video_id>.npy, ...; searched recursively), e.g. the unpacked "
+        "crosstask_features.zip, CrossTask_s3d.zip or COIN_s3d.zip; or one Parquet table "
+        "(video_id, second, feature).",
+    )
+    features_format: Literal["auto", "crosstask", "s3d", "generic"] = setting(
+        "auto",
+        "What the feature files are: crosstask (release .npy, seconds x 3200), s3d (PDPP's "
+        "pickled dicts / .npz with 'frames_features', seconds x 512), generic "
+        "(.npy/.npz/.safetensors/Parquet of seconds x D) or auto (by content).",
+    )
+    feature_window: int = setting(
+        3,
+        "--encoder precomputed: seconds per observation, PDPP's M: a step's start reads "
+        "seconds [s, s+M), the goal [e-2, e-2+M).",
+    )
+    feature_pooling: Literal["concat", "mean"] = setting(
+        "concat",
+        "--encoder precomputed: concat (M x D, PDPP's observation) or mean (the D-d average "
+        "of the M seconds).",
+    )
 
     def validate(self) -> None:
         from geoworld_cli.encoders.registry import check_name

@@ -20,7 +20,9 @@ from geoworld_cli.cli.common import (
     open_run,
     print_json,
 )
+from geoworld_cli.cli.options import Given, config_options, field_help, stage_config
 from geoworld_cli.cli.tables import comparison_table, results_table
+from geoworld_cli.evaluation.config import EvaluateConfig
 
 RunsOpt = Annotated[
     list[Path] | None,
@@ -41,32 +43,9 @@ def register(app: typer.Typer) -> None:
 
 
 @handle_errors
+@config_options(EvaluateConfig)
 def evaluate(
     run: RunsOpt = None,
-    miou: Annotated[
-        str | None,
-        typer.Option(
-            "--miou",
-            help="mIoU convention: sequence (per-episode set IoU, the default), batch "
-            "(batch-level set IoU, needs --batch-size), cumulative (never-cleared sets) or "
-            "bitwise (P3IV integer IoU).",
-        ),
-    ] = None,
-    batch_size: Annotated[
-        int | None,
-        typer.Option(
-            "--batch-size",
-            help="Episodes per batch, in test order: required by --miou batch (e.g. 256 as in "
-            "PDPP); optional for cumulative (sets reset per batch).",
-        ),
-    ] = None,
-    macc: Annotated[
-        str | None,
-        typer.Option(
-            "--macc",
-            help="mAcc: micro (per-step accuracy, the default) or macro_precision (P3IV).",
-        ),
-    ] = None,
     out: Annotated[
         Path | None,
         typer.Option(
@@ -75,40 +54,14 @@ def evaluate(
     ] = None,
     compare: Annotated[
         tuple[str, str] | None,
-        typer.Option(
-            "--compare",
-            help="Two rows A B (each a label as printed, e.g. 'GeoWorld SFT', or a 1-based row "
-            "number such as 3): the paired bootstrap 95% interval of A − B in SR / mAcc / mIoU "
-            "over their common episodes (more pairs: compare = [[A, B], ...] in the recipe's "
-            "[evaluate] table).",
-        ),
-    ] = None,
-    default_compare: Annotated[
-        bool | None,
-        typer.Option(
-            "--default-compare/--no-default-compare",
-            help="Also compare hyperbolic − Euclidean for each pair of rows alike but in "
-            "geometry (default on).",
-        ),
-    ] = None,
-    resamples: Annotated[
-        int | None, typer.Option("--resamples", help="Bootstrap resamples (default 10000).")
-    ] = None,
-    bootstrap_seed: Annotated[
-        int | None, typer.Option("--bootstrap-seed", help="Seed of the bootstrap's generator.")
-    ] = None,
-    split: Annotated[
-        str | None,
-        typer.Option(
-            "--split",
-            help="Plans of this split: test (default; RUN/eval/) or val (held-out training "
-            "videos, where choices are made; RUN/eval-val/).",
-        ),
+        typer.Option("--compare", help=field_help(EvaluateConfig, "compare")),
     ] = None,
     from_run: FromOpt = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    *,
+    given: Given,
 ) -> None:
     """Gather the plans of every --run and write RUN/eval/results.md and results.json.
 
@@ -120,27 +73,11 @@ def evaluate(
     model-vs-search error split. A --from run is the source of every --run (where their
     sft/grl stages may live); without it each run's recorded source is used.
     """
-    from geoworld_cli.config import build_config, load_recipe, recipe_section
-    from geoworld_cli.evaluation.evaluate import EvaluateConfig, run_evaluate
+    from geoworld_cli.evaluation.evaluate import run_evaluate
 
-    recipe = load_recipe(config)
-    overrides = {
-        "split": split,
-        "miou": miou,
-        "batch_size": batch_size,
-        "macc": macc,
-        "compare": [list(compare)] if compare else None,
-        "default_compare": default_compare,
-        "resamples": resamples,
-        "bootstrap_seed": bootstrap_seed,
-    }
-    cfg = build_config(
-        EvaluateConfig,
-        recipe_section(recipe, "evaluate", str(config)),
-        {k: v for k, v in overrides.items() if v is not None},
-        source=str(config),
-        section="evaluate",
-    )
+    if compare:
+        given["compare"] = [list(compare)]
+    cfg = stage_config(EvaluateConfig, config, "evaluate", given)
     paths = list(run) if run else [DEFAULT_RUN]
     runs = [open_run(p, from_run, create=False) for p in paths]  # after the config is valid
     result = run_evaluate(runs, cfg, force=force, out=out)

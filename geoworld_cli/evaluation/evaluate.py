@@ -8,67 +8,17 @@ when a plan is rerun.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from geoworld_cli.config import check, check_between, check_seed
-from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.errors import RunError
+from geoworld_cli.evaluation.config import EvaluateConfig
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
 
 STAGE_KEY = "evaluate"
 OUT_DIR = "eval"
-
-
-@dataclass
-class EvaluateConfig:
-    """Options of ``geoworld evaluate``.
-
-    miou: which mIoU convention (benchmarks.md §3.3); "sequence" is the intended definition.
-    batch_size: episodes per mini-batch, in test-set order, for the batch-dependent mIoU
-        conventions: required by "batch", optional for "cumulative" (sets then reset per
-        batch; without it they accumulate over the whole test set), meaningless otherwise.
-    macc: "micro" per-step accuracy (the default) or "macro_precision" (P3IV's "mAcc").
-    split: which plans to evaluate: "test" (the default) or "val" (the held-out training
-        videos every choice is made on); written to ``eval/`` and ``eval-val/`` respectively.
-    compare: pairs [A, B] of row selectors (a label as printed, or a 1-based row number) whose
-        paired bootstrap interval of A − B is reported; default_compare adds hyperbolic −
-        Euclidean for every pair of rows alike but in geometry. resamples / bootstrap_seed:
-        the bootstrap's resamples and generator seed (``evaluation/bootstrap.py``).
-    """
-
-    split: str = "test"
-    miou: Literal["sequence", "batch", "cumulative", "bitwise"] = "sequence"
-    batch_size: int | None = None
-    macc: Literal["micro", "macro_precision"] = "micro"
-    compare: list[list[str]] = field(default_factory=list)
-    default_compare: bool = True
-    resamples: int = 10_000
-    bootstrap_seed: int = 0
-
-    def validate(self) -> None:
-        for pair in self.compare:
-            check(
-                isinstance(pair, list | tuple) and len(pair) == 2,
-                "compare",
-                pair,
-                "pairs of two row selectors [A, B]",
-            )
-        check_between(self.resamples, "resamples", 100, 10_000_000)
-        check_seed(self.bootstrap_seed, "bootstrap_seed")
-        if self.batch_size is not None:
-            check_between(self.batch_size, "batch_size", 1, 10_000_000)
-        if self.batch_size is not None:
-            check(self.batch_size >= 1, "batch_size", self.batch_size, "a positive integer")
-            check_between(self.batch_size, "batch_size", 1, 10**9)
-            if self.miou not in ("batch", "cumulative"):
-                raise ConfigError(
-                    f"batch_size = {self.batch_size} only applies to miou = 'batch' or "
-                    f"'cumulative' (got miou = {self.miou!r})"
-                )
-        elif self.miou == "batch":
-            raise ConfigError("miou = 'batch' needs batch_size (e.g. --batch-size 256, as in PDPP)")
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from geoworld_cli.config import check, check_between, check_seed
+from geoworld_cli.config import check, check_between, check_seed, setting
 
 
 @dataclass
@@ -26,18 +26,33 @@ class LandscapeConfig:
     seed: episode order, subset draws, fallback u2 direction.
     """
 
-    grid: int = 41
-    radius: float | None = None
-    episodes: int = 4
-    horizon: int = 3
-    convention: Literal["pdpp", "p3iv", "schema", "plain"] = "pdpp"
-    split: str = "test"
-    delta_subsets: int = 10
-    delta_size: int = 500
-    delta_base_points: int = 1
-    checkpoint: Literal["auto", "sft", "grl"] = "auto"
-    goal_projection: Literal["target", "online"] = "target"
-    seed: int = 0
+    grid: int = setting(41, "Grid points per axis.")
+    radius: float | None = setting(
+        None,
+        "Half-width R of the (α, β) grid in tangent length (geodesic length on the ball, L2 "
+        "for the Euclidean model). Default: 1.5 × the largest start-to-goal length of the "
+        "chosen episodes.",
+    )
+    episodes: int = setting(4, "Test episodes to landscape per model.")
+    horizon: int = setting(3, "Episode horizon T.")
+    convention: Literal["pdpp", "p3iv", "schema", "plain"] = setting(
+        "pdpp", "Episode convention: pdpp, p3iv, schema or plain."
+    )
+    split: str = setting("test", "Which split's episodes.")
+    delta_subsets: int = setting(10, "Gromov δ: number K of random subsets.")
+    delta_size: int = setting(500, "Gromov δ: points M per subset, without replacement.")
+    delta_base_points: int = setting(
+        1, "Gromov δ: base points per subset (1 = fast lower bound; M = exact)."
+    )
+    checkpoint: Literal["auto", "sft", "grl"] = setting(
+        "auto", "Which model: auto (grl if present, else sft), sft or grl."
+    )
+    goal_projection: Literal["target", "online"] = setting(
+        "target",
+        "Encode goals and one-step targets with the EMA 'target' projection (the default, as "
+        "geoworld plan does) or the 'online' one.",
+    )
+    seed: int = setting(0, "Episode order and δ subset draws.")
 
     def validate(self) -> None:
         check(self.grid >= 3, "grid", self.grid, "an integer >= 3")

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from geoworld_cli.analysis.config import LandscapeConfig
 from geoworld_cli.cli.common import (
     DEFAULT_RUN,
     ConfigOpt,
@@ -18,6 +19,7 @@ from geoworld_cli.cli.common import (
     handle_errors,
     print_json,
 )
+from geoworld_cli.cli.options import Given, config_options, stage_config
 
 RunsOpt = Annotated[
     list[Path] | None,
@@ -37,72 +39,15 @@ def register(app: typer.Typer) -> None:
 
 
 @handle_errors
+@config_options(LandscapeConfig)
 def landscape(
     run: RunsOpt = None,
-    grid: Annotated[
-        int | None, typer.Option("--grid", help="Grid points per axis (default 41).")
-    ] = None,
-    radius: Annotated[
-        float | None,
-        typer.Option(
-            "--radius",
-            help="Half-width R of the (α, β) grid in tangent length (geodesic length on the "
-            "ball, L2 for the Euclidean model). Default: 1.5 × the largest start-to-goal "
-            "length of the chosen episodes.",
-        ),
-    ] = None,
-    episodes: Annotated[
-        int | None,
-        typer.Option("--episodes", help="Test episodes to landscape per model (default 4)."),
-    ] = None,
-    horizon: Annotated[
-        int | None, typer.Option("--horizon", help="Episode horizon T (default 3).")
-    ] = None,
-    convention: Annotated[
-        str | None,
-        typer.Option("--convention", help="Episode convention: pdpp, p3iv, schema or plain."),
-    ] = None,
-    split: Annotated[
-        str | None, typer.Option("--split", help="Which split's episodes (default test).")
-    ] = None,
-    delta_subsets: Annotated[
-        int | None,
-        typer.Option("--delta-subsets", help="Gromov δ: number K of random subsets (default 10)."),
-    ] = None,
-    delta_size: Annotated[
-        int | None,
-        typer.Option(
-            "--delta-size", help="Gromov δ: points M per subset, without replacement (500)."
-        ),
-    ] = None,
-    delta_base_points: Annotated[
-        int | None,
-        typer.Option(
-            "--delta-base-points",
-            help="Gromov δ: base points per subset (1 = fast lower bound; M = exact).",
-        ),
-    ] = None,
-    checkpoint: Annotated[
-        str | None,
-        typer.Option(
-            "--checkpoint", help="Which model: auto (grl if present, else sft), sft or grl."
-        ),
-    ] = None,
-    goal_projection: Annotated[
-        str | None,
-        typer.Option(
-            "--goal-projection",
-            help="Encode goals and one-step targets with the EMA 'target' projection (the "
-            "default, as geoworld plan does) or the 'online' one.",
-        ),
-    ] = None,
-    seed: Annotated[
-        int | None, typer.Option("--seed", help="Episode order and δ subset draws (default 0).")
-    ] = None,
     from_run: FromOpt = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    *,
+    given: Given,
 ) -> None:
     """Energy landscapes, Gromov δ, curvature trend and SR vs horizon (PNG + JSON).
 
@@ -112,32 +57,10 @@ def landscape(
     plotted too. Written into RUN/landscape/ of the first --run. A --from run is the source of
     every --run (e.g. their shared extract).
     """
-    from geoworld_cli.analysis.config import LandscapeConfig
     from geoworld_cli.analysis.landscape import run_landscape
-    from geoworld_cli.config import build_config, load_recipe, recipe_section
     from geoworld_cli.run import RunDir
 
-    overrides = {
-        "grid": grid,
-        "radius": radius,
-        "episodes": episodes,
-        "horizon": horizon,
-        "convention": convention,
-        "split": split,
-        "delta_subsets": delta_subsets,
-        "delta_size": delta_size,
-        "delta_base_points": delta_base_points,
-        "checkpoint": checkpoint,
-        "goal_projection": goal_projection,
-        "seed": seed,
-    }
-    cfg = build_config(
-        LandscapeConfig,
-        recipe_section(load_recipe(config), "landscape", str(config)),
-        overrides,
-        source=str(config),
-        section="landscape",
-    )
+    cfg = stage_config(LandscapeConfig, config, "landscape", given)
     paths = list(run) if run else [DEFAULT_RUN]
     source = RunDir(from_run, create=False) if from_run is not None else None
     runs = [RunDir(p, source=source, create=False) for p in paths]

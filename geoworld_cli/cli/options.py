@@ -87,7 +87,7 @@ def field_options(cls: type) -> list[tuple[str, inspect.Parameter]]:
             f.name,
             inspect.Parameter.KEYWORD_ONLY,
             default=default,
-            annotation=Annotated[tp, option],
+            annotation=Annotated[tp | None, option],  # None: a field's None default
         )
         out.append((f.name, param))
     return out

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated
-
 import typer
 
 from geoworld_cli.cli.common import (
@@ -18,6 +15,8 @@ from geoworld_cli.cli.common import (
     lit,
     print_json,
 )
+from geoworld_cli.cli.options import Given, config_options
+from geoworld_cli.data.synthetic.presets import SynthConfig
 
 
 def register(app: typer.Typer) -> None:
@@ -26,111 +25,13 @@ def register(app: typer.Typer) -> None:
 
 
 @handle_errors
+@config_options(SynthConfig)
 def synth(
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            "--out", help="Dataset folder to write (created; resumed if it holds the same config)."
-        ),
-    ] = None,
-    layout: Annotated[
-        str | None,
-        typer.Option(
-            "--layout",
-            help="File layout: crosstask or coin (the real formats, so the "
-            "same readers load it). With --from-annotations: the input's format.",
-        ),
-    ] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            "--preset",
-            help="test (seconds), demo (the default; under a minute) or "
-            "benchmark: fills every option below; given options override it.",
-        ),
-    ] = None,
-    tasks: Annotated[int | None, typer.Option("--tasks", help="Number of tasks.")] = None,
-    steps_per_task: Annotated[
-        int | None,
-        typer.Option(
-            "--steps-per-task",
-            help="Expected number of steps of a video (the grammar "
-            "grows until its expected expansion reaches it).",
-        ),
-    ] = None,
-    videos_per_task: Annotated[
-        int | None, typer.Option("--videos-per-task", help="Videos generated per task.")
-    ] = None,
-    slots: Annotated[
-        int | None, typer.Option("--slots", help="Object slots in the scene (2..9).")
-    ] = None,
-    fps: Annotated[int | None, typer.Option("--fps", help="Frames per second.")] = None,
-    size: Annotated[
-        int | None, typer.Option("--size", help="Frame width = height in pixels (even).")
-    ] = None,
-    seed: Annotated[
-        int | None, typer.Option("--seed", help="Seed: same seed and options, same dataset.")
-    ] = None,
-    difficulty: Annotated[
-        str | None,
-        typer.Option(
-            "--difficulty",
-            help="easy, medium (default) or hard: nuisance (camera "
-            "jitter, distractors, occlusion, palette) and how often step effects are "
-            "hidden or steps branch.",
-        ),
-    ] = None,
-    test_fraction: Annotated[
-        float | None,
-        typer.Option("--test-fraction", help="Fraction of each task's videos in the test split."),
-    ] = None,
-    step_seconds: Annotated[
-        tuple[float, float] | None,
-        typer.Option("--step-seconds", help="MIN MAX duration of a step in seconds."),
-    ] = None,
-    gap_seconds: Annotated[
-        tuple[float, float] | None,
-        typer.Option("--gap-seconds", help="MIN MAX idle gap between steps in seconds."),
-    ] = None,
-    crf: Annotated[
-        int | None, typer.Option("--crf", help="x264 quality (lower = better, bigger files).")
-    ] = None,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            "--workers",
-            help="Processes that render videos (0 = one per CPU; the "
-            "output does not depend on it).",
-        ),
-    ] = None,
-    from_annotations: Annotated[
-        Path | None,
-        typer.Option(
-            "--from-annotations",
-            help="Render stand-in videos for real annotations: a "
-            "CrossTask folder (tasks_primary.txt, videos.csv, annotations/) or a COIN "
-            "JSON file / folder holding COIN.json.",
-        ),
-    ] = None,
-    time_scale: Annotated[
-        float | None,
-        typer.Option(
-            "--time-scale",
-            help="With --from-annotations: multiply every time by "
-            "this (default 0.1: a 3-minute video becomes 18 s).",
-        ),
-    ] = None,
-    max_videos: Annotated[
-        int | None,
-        typer.Option(
-            "--max-videos",
-            help="With --from-annotations: render only this many "
-            "videos, round-robin over tasks (train and test alternate).",
-        ),
-    ] = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
+    *,
+    given: Given,
 ) -> None:
     """Generate a synthetic procedure dataset: real video files plus annotations in the
     CrossTask or COIN layout, the true scene state at every step boundary (states.json) and
@@ -142,29 +43,8 @@ def synth(
 
     recipe = load_recipe(config)
     values = recipe_section(recipe, "synth", str(config)) if config else {}
-    overrides = {
-        "out": out,
-        "layout": layout,
-        "preset": preset,
-        "tasks": tasks,
-        "steps_per_task": steps_per_task,
-        "videos_per_task": videos_per_task,
-        "slots": slots,
-        "fps": fps,
-        "size": size,
-        "seed": seed,
-        "difficulty": difficulty,
-        "test_fraction": test_fraction,
-        "step_seconds": step_seconds,
-        "gap_seconds": gap_seconds,
-        "crf": crf,
-        "workers": workers,
-        "from_annotations": from_annotations,
-        "time_scale": time_scale,
-        "max_videos": max_videos,
-    }
     source = f"{config}" if config else "command line"
-    cfg = make_config(values, overrides, source=source)
+    cfg = make_config(values, given, source=source)
 
     if as_json:
         result = run_synth(cfg, force=force)

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import build_config, check, check_between, check_seed
+from geoworld_cli.config import build_config, check, check_between, check_seed, setting
 from geoworld_cli.errors import ConfigError
 
 Layout = Literal["crosstask", "coin"]
@@ -97,25 +97,62 @@ class SynthConfig:
     multiplied by ``time_scale``; ``max_videos`` renders a subset, round-robin over tasks).
     """
 
-    out: Path | None = None
-    layout: Layout = "crosstask"
-    preset: PresetName = "demo"
-    tasks: int = 6
-    steps_per_task: int = 6
-    videos_per_task: int = 30
-    slots: int = 6
-    fps: int = 8
-    size: int = 64
-    seed: int = 0
-    difficulty: DifficultyName = "medium"
-    test_fraction: float = 0.3
-    step_seconds: tuple[float, float] = (0.75, 1.5)
-    gap_seconds: tuple[float, float] = (0.25, 0.75)
-    crf: int = 20
-    workers: int = 1
-    from_annotations: Path | None = None
-    time_scale: float = 0.1
-    max_videos: int | None = None
+    out: Path | None = setting(
+        None, "Dataset folder to write (created; resumed if it holds the same config)."
+    )
+    layout: Layout = setting(
+        "crosstask",
+        "File layout: crosstask or coin (the real formats, so the same readers load it). With "
+        "--from-annotations: the input's format.",
+    )
+    preset: PresetName = setting(
+        "demo",
+        "test (seconds), demo (the default; under a minute) or benchmark: fills every option "
+        "below; given options override it.",
+    )
+    tasks: int = setting(6, "Number of tasks.")
+    steps_per_task: int = setting(
+        6,
+        "Expected number of steps of a video (the grammar grows until its expected expansion "
+        "reaches it).",
+    )
+    videos_per_task: int = setting(30, "Videos generated per task.")
+    slots: int = setting(6, "Object slots in the scene (2..9).")
+    fps: int = setting(8, "Frames per second.")
+    size: int = setting(64, "Frame width = height in pixels (even).")
+    seed: int = setting(0, "Seed: same seed and options, same dataset.")
+    difficulty: DifficultyName = setting(
+        "medium",
+        "easy, medium (default) or hard: nuisance (camera jitter, distractors, occlusion, "
+        "palette) and how often step effects are hidden or steps branch.",
+    )
+    test_fraction: float = setting(0.3, "Fraction of each task's videos in the test split.")
+    step_seconds: tuple[float, float] = setting(
+        (0.75, 1.5), "MIN MAX duration of a step in seconds."
+    )
+    gap_seconds: tuple[float, float] = setting(
+        (0.25, 0.75), "MIN MAX idle gap between steps in seconds."
+    )
+    crf: int = setting(20, "x264 quality (lower = better, bigger files).")
+    workers: int = setting(
+        1,
+        "Processes that render videos (0 = one per CPU; the output does not depend on it).",
+    )
+    from_annotations: Path | None = setting(
+        None,
+        "Render stand-in videos for real annotations: a CrossTask folder (tasks_primary.txt, "
+        "videos.csv, annotations/) or a COIN JSON file / folder holding COIN.json.",
+    )
+    time_scale: float = setting(
+        0.1,
+        "With --from-annotations: multiply every time by this (a 3-minute video becomes "
+        "18 s at 0.1).",
+    )
+    max_videos: int | None = setting(
+        None,
+        "With --from-annotations: render only this many videos, round-robin over tasks (train "
+        "and test alternate).",
+    )
 
     def validate(self) -> None:
         if self.out is None:

@@ -31,8 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from geoworld_cli.config import build_config, check, check_between, check_seed
-from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
+from geoworld_cli.config import build_config, check, check_between, check_seed, setting
 
 GEOMETRIES = ("hyperbolic", "euclidean")
 BASELINES = ("random", "retrieval", "oracle")
@@ -55,18 +54,33 @@ class DemoConfig:
     (``training/objectives.py``). The remaining fields override the preset (None keeps it).
     """
 
-    preset: Literal["test", "demo", "benchmark"] = "demo"
-    encoder: str | None = None
-    horizons: list[int] | None = None
-    seed: int = 0
-    seeds: int | None = None
-    objective: Literal["paper", "anticollapse"] = "paper"
-    sft_steps: int | None = None
-    grl_steps: int | None = None
-    samples: int | None = None
-    elites: int | None = None
-    iterations: int | None = None
-    model_preset: Literal["tiny", "small", "base"] | None = None
+    preset: Literal["test", "demo", "benchmark"] = setting(
+        "demo",
+        "Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about 10 min; the "
+        "default, unless the recipe's [demo] table names one) or 'benchmark' (3 seeds, under "
+        "an hour).",
+    )
+    encoder: str | None = setting(
+        None,
+        "Frozen encoder of the extract: 'auto' (efficientnet-lite0 when installed, else "
+        "pixels), 'pixels', 'efficientnet-lite0' (default: the preset's, pixels).",
+    )
+    horizons: list[int] | None = setting(
+        None, "Plan length T; repeat for several (default: preset's).", flags=("--horizon",)
+    )
+    seed: int = setting(0, "Seed of every stage (training seeds: seed, seed+1, ...).")
+    seeds: int | None = setting(None, "Training seeds per geometry (default: preset's).")
+    objective: Literal["paper", "anticollapse"] = setting(
+        "paper", "sft/grl objective: paper or anticollapse."
+    )
+    sft_steps: int | None = setting(None, "SFT steps (default: preset's).")
+    grl_steps: int | None = setting(None, "GRL steps (default: preset's).")
+    samples: int | None = setting(None, "CEM samples N (default: preset's).")
+    elites: int | None = setting(None, "CEM elites K (default: preset's).")
+    iterations: int | None = setting(None, "CEM iterations I (default: preset's).")
+    model_preset: Literal["tiny", "small", "base"] | None = setting(
+        None, "Model size of sft (default: preset's).", cli=False
+    )
 
     def validate(self) -> None:
         for h in self.horizons or []:
@@ -101,25 +115,58 @@ class Budget:
     synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
     seeds: int = 1
 
+    def tables(self) -> dict[str, dict[str, Any]]:
+        """The recipe tables of the stages this budget sets (what pipelines/demo.toml says for
+        the ``demo`` preset; the demo adds seeds, geometry, data paths and the device)."""
+        return {
+            "synth": {"preset": self.synth_preset, **dict(self.synth)},
+            "extract": {"dataset": "synthetic", "encoder": self.encoder},
+            "sft": {
+                "preset": self.model_preset,
+                "max_steps": self.sft_steps,
+                "batch_size": self.batch_size,
+            },
+            "grl": {
+                "max_steps": self.grl_steps,
+                "batch_size": self.batch_size,
+                "horizon": max(self.horizons),
+            },
+            "plan": {"samples": self.samples, "elites": self.elites, "iterations": self.iterations},
+        }
+
 
 PRESETS: dict[str, Budget] = {
-    "test": Budget("test", "pixels", (3, 4), "tiny", 150, 60, 32, 128, 16, 4, 15, 120, seeds=2),
+    "test": Budget(
+        synth_preset="test",
+        encoder="pixels",
+        horizons=(3, 4),
+        model_preset="tiny",
+        sft_steps=150,
+        grl_steps=60,
+        batch_size=32,
+        samples=128,
+        elites=16,
+        iterations=4,
+        grid=15,
+        delta_size=120,
+        seeds=2,
+    ),
     # 100 videos per task: the model's test accuracy is data-bound (58 % → 89 % one-step action
     # accuracy after GRL going from 30 to 100 videos per task); a smaller test fraction keeps
     # the number of test episodes (and so the CEM time) about the same.
     "demo": Budget(
-        "demo",
-        "pixels",
-        (3, 4, 5, 6),
-        "tiny",
-        800,
-        500,
-        64,
-        200,
-        25,
-        5,
-        31,
-        400,
+        synth_preset="demo",
+        encoder="pixels",
+        horizons=(3, 4, 5, 6),
+        model_preset="tiny",
+        sft_steps=800,
+        grl_steps=500,
+        batch_size=64,
+        samples=200,
+        elites=25,
+        iterations=5,
+        grid=31,
+        delta_size=400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
     ),
 }
@@ -185,6 +232,7 @@ def run_demo(
     from geoworld_cli.extraction.stage import run_extract
     from geoworld_cli.planning.config import PlanConfig
     from geoworld_cli.planning.planner import run_plan
+    from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
     from geoworld_cli.training.grl import GRLConfig, run_grl
     from geoworld_cli.training.sft import SFTConfig, run_sft
 

@@ -59,6 +59,20 @@ JsonOpt = Annotated[
 ]
 
 DEFAULT_RUN = Path("runs/default")
+
+
+def runs_option(help: str) -> Any:
+    """``--run`` given several times (evaluate, landscape): ``help`` says what a run is for."""
+    return Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--run",
+            envvar="GEOWORLD_RUN",
+            help=f"{help} Default: {DEFAULT_RUN} (env GEOWORLD_RUN).",
+        ),
+    ]
+
+
 QUIET_ENV = "GEOWORLD_QUIET"
 
 

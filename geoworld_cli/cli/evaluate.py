@@ -19,22 +19,17 @@ from geoworld_cli.cli.common import (
     is_quiet,
     open_run,
     print_json,
+    runs_option,
 )
 from geoworld_cli.cli.options import Given, config_options, field_help, stage_config
 from geoworld_cli.cli.tables import comparison_table, results_table
 from geoworld_cli.evaluation.config import EvaluateConfig
 
-RunsOpt = Annotated[
-    list[Path] | None,
-    typer.Option(
-        "--run",
-        envvar="GEOWORLD_RUN",
-        help="Run directory whose plans to evaluate; repeat it to put several runs (e.g. one "
-        "per geometry, or every run of a sweep) in one table. The stage is recorded in the "
-        f"FIRST run; results go to RUN/eval/ unless --out. Default: {DEFAULT_RUN} "
-        "(env GEOWORLD_RUN).",
-    ),
-]
+RunsOpt = runs_option(
+    "Run directory whose plans to evaluate; repeat it to put several runs (e.g. one "
+    "per geometry, or every run of a sweep) in one table. The stage is recorded in the "
+    "FIRST run; results go to RUN/eval/ unless --out."
+)
 
 
 def register(app: typer.Typer) -> None:

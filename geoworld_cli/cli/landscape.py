@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated
-
 import typer
 
 from geoworld_cli.analysis.config import LandscapeConfig
@@ -18,19 +15,15 @@ from geoworld_cli.cli.common import (
     err_console,
     handle_errors,
     print_json,
+    runs_option,
 )
 from geoworld_cli.cli.options import Given, config_options, stage_config
 
-RunsOpt = Annotated[
-    list[Path] | None,
-    typer.Option(
-        "--run",
-        envvar="GEOWORLD_RUN",
-        help="Run directory with a trained model; repeat it (e.g. one Euclidean and one "
-        "hyperbolic run) to put the models side by side. Output goes into the FIRST run "
-        f"(RUN/landscape/). Default: {DEFAULT_RUN} (env GEOWORLD_RUN).",
-    ),
-]
+RunsOpt = runs_option(
+    "Run directory with a trained model; repeat it (e.g. one Euclidean and one "
+    "hyperbolic run) to put the models side by side. Output goes into the FIRST run "
+    "(RUN/landscape/)."
+)
 
 
 def register(app: typer.Typer) -> None:

@@ -126,6 +126,7 @@ def config_options(cls: type, exclude: tuple[str, ...] = ()) -> Callable[[Callab
             return fn(**kwargs, given=given)
 
         command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        command.config_fields = tuple(names)  # type: ignore[attr-defined]
         command.__annotations__ = {p.name: p.annotation for p in params}
         del command.__wrapped__  # typer reads __signature__, not fn's own parameters
         return command

@@ -130,40 +130,35 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
     console.print(table)
 
 
-# ---------------------------------------------------------------------------- sft
-@handle_errors
-@config_options(SFTConfig)
-def sft(
-    run: RunOpt = DEFAULT_RUN,
-    from_run: FromOpt = None,
-    config: ConfigOpt = None,
-    progress: ProgressOpt = True,
-    tensorboard: TensorBoardOpt = None,
-    force: ForceOpt = False,
-    as_json: JsonOpt = False,
-    *,
-    given: Given,
-) -> None:
-    """Supervised fine-tuning (teacher forcing + 2-step rollout) on the run's features.
+def _training_command(stage: str, cls: type, doc: str) -> Any:
+    """``geoworld sft`` or ``geoworld grl``: the options of ``cls`` plus the run's own."""
 
-    Writes RUN/sft/{model.safetensors, trainer_state.safetensors, metrics.jsonl, summary.json};
-    rerun after a kill to resume from the last checkpoint.
-    """
-    from geoworld_cli.training.sft import run_sft
+    def command(
+        run: RunOpt = DEFAULT_RUN,
+        from_run: FromOpt = None,
+        config: ConfigOpt = None,
+        progress: ProgressOpt = True,
+        tensorboard: TensorBoardOpt = None,
+        force: ForceOpt = False,
+        as_json: JsonOpt = False,
+        *,
+        given: Given,
+    ) -> None:
+        import importlib
 
-    _train("sft", run_sft, stage_config(SFTConfig, config, "sft", given), locals())
+        run_stage = getattr(
+            importlib.import_module(f"geoworld_cli.training.{stage}"), f"run_{stage}"
+        )
+        cfg = stage_config(cls, config, stage, given)
+        rd = open_run(run, from_run)
+        with stage_log(rd.path(stage, f"{stage}.log")), curve_options(tensorboard):
+            result = run_stage(rd, cfg, force=force, progress=progress and not is_quiet())
+            if _is_main_process():
+                report_skip(result_outcome(result), as_json)
+            _print_summary(result, run, as_json)
 
-
-def _train(stage: str, run_stage: Any, cfg: Any, opts: dict[str, Any]) -> None:
-    """Run ``run_stage`` (run_sft or run_grl) with ``cfg`` and print its outcome."""
-    run, as_json = opts["run"], opts["as_json"]
-    rd = open_run(run, opts["from_run"])
-    with stage_log(rd.path(stage, f"{stage}.log")), curve_options(opts["tensorboard"]):
-        progress = opts["progress"] and not is_quiet()
-        result = run_stage(rd, cfg, force=opts["force"], progress=progress)
-        if _is_main_process():
-            report_skip(result_outcome(result), as_json)
-        _print_summary(result, run, as_json)
+    command.__name__, command.__qualname__, command.__doc__ = stage, stage, doc
+    return handle_errors(config_options(cls)(command))
 
 
 def result_outcome(result: Any) -> Any:
@@ -173,24 +168,20 @@ def result_outcome(result: Any) -> Any:
     return SimpleNamespace(skipped=result.skipped, key=result.stage)
 
 
-# ---------------------------------------------------------------------------- grl
-@handle_errors
-@config_options(GRLConfig)
-def grl(
-    run: RunOpt = DEFAULT_RUN,
-    from_run: FromOpt = None,
-    config: ConfigOpt = None,
-    progress: ProgressOpt = True,
-    tensorboard: TensorBoardOpt = None,
-    force: ForceOpt = False,
-    as_json: JsonOpt = False,
-    *,
-    given: Given,
-) -> None:
+sft = _training_command(
+    "sft",
+    SFTConfig,
+    """Supervised fine-tuning (teacher forcing + 2-step rollout) on the run's features.
+
+    Writes RUN/sft/{model.safetensors, trainer_state.safetensors, metrics.jsonl, summary.json};
+    rerun after a kill to resume from the last checkpoint.
+    """,
+)
+grl = _training_command(
+    "grl",
+    GRLConfig,
     """Geometric RL: refine the SFT model with discounted rollout distances + triangle term.
 
     Starts from RUN/sft/model.safetensors (of --run, or of --from); writes RUN/grl/.
-    """
-    from geoworld_cli.training.grl import run_grl
-
-    _train("grl", run_grl, stage_config(GRLConfig, config, "grl", given), locals())
+    """,
+)

@@ -34,11 +34,15 @@ def test_every_stage_command_reads_a_recipe():
     ("name", "fn"), RECIPE_COMMANDS, ids=lambda x: " ".join(x) if isinstance(x, tuple) else ""
 )
 def test_recipe_options_default_to_not_given(name, fn):
-    """A default other than None would be passed as an override and beat the recipe."""
+    """A default other than None would be passed as an override and beat the recipe, unless
+    the option is generated from the config (``cli/options.py``: only typed values override)."""
+    generated = set(getattr(fn, "config_fields", ()))
     bad = {
         p: par.default
         for p, par in inspect.signature(fn).parameters.items()
-        if p not in NOT_RECIPE_KEYS and par.default is not None
+        if p not in NOT_RECIPE_KEYS | generated
+        and par.default is not None
+        and par.default is not inspect.Parameter.empty
     }
     assert bad == {}, f"geoworld {' '.join(name)}: options with a default that overrides: {bad}"
 

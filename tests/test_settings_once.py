@@ -1,0 +1,218 @@
+"""Each setting is declared once: the config field is the option, the recipe key and the
+dumped config (``cli/options.py``); hashes of existing configs are unchanged."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from geoworld_cli.cli.app import app
+from geoworld_cli.cli.common import ConfigOpt
+from geoworld_cli.cli.options import Given, config_options, stage_config
+from geoworld_cli.config import build_config, setting
+from geoworld_cli.run.fingerprint import config_hash, to_jsonable
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+
+#: config_hash of each default config, computed on c65bdf5 (before the options were generated
+#: from the dataclasses): run directories of that code stay up to date.
+DEFAULT_HASHES = {
+    "SFTConfig": "19b834277f303963",
+    "GRLConfig": "c1835febf1993e0e",
+    "PlanConfig": "083744e9987adca9",
+    "ExtractConfig": "dfa90bde093d6f25",
+    "EvaluateConfig": "64ef9e947b72f569",
+    "LandscapeConfig": "4af1e738665c1716",
+    "SynthConfig": "7444ef3d13a7a2da",
+    "DemoConfig": "e2bf038391b3a93b",
+}
+
+
+def _configs():
+    from geoworld_cli.analysis.config import LandscapeConfig
+    from geoworld_cli.data.synthetic.presets import SynthConfig
+    from geoworld_cli.demo import DemoConfig
+    from geoworld_cli.evaluation.evaluate import EvaluateConfig
+    from geoworld_cli.extraction.config import ExtractConfig
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.training.grl import GRLConfig
+    from geoworld_cli.training.sft import SFTConfig
+
+    return [SFTConfig, GRLConfig, PlanConfig, ExtractConfig, EvaluateConfig, LandscapeConfig] + [
+        SynthConfig,
+        DemoConfig,
+    ]
+
+
+@pytest.mark.parametrize("cls", _configs(), ids=lambda c: c.__name__)
+def test_default_config_hashes_are_those_of_before(cls):
+    assert config_hash(cls()) == DEFAULT_HASHES[cls.__name__]
+
+
+def test_training_hashes_with_settings_are_those_of_before():
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.training.grl import GRLConfig
+    from geoworld_cli.training.sft import SFTConfig
+
+    sft = SFTConfig(
+        objective="anticollapse", geometry="euclidean", lr=1e-3, max_steps=5,
+        instance_weight=0.2, amp=True,
+    )  # fmt: skip
+    grl = GRLConfig(objective="paper", lr=1e-3, warmup_steps=3, batch_size=8, horizon=3)
+    assert config_hash(sft) == "72d0efcbe1fc3e1b"
+    assert config_hash(grl) == "e0483801577f908a"
+    assert config_hash(PlanConfig().stage_config(3)) == "7f30b910588143fe"
+    # flat, as before: the shared parts add no nesting to the dumped config
+    assert all(not isinstance(v, dict) for v in to_jsonable(sft).values())
+
+
+def test_grl_keeps_the_shared_settings_meaning_with_its_own_defaults():
+    from geoworld_cli.training.config import Optimiser
+    from geoworld_cli.training.grl import GRLConfig
+    from geoworld_cli.training.losses import AntiCollapse
+    from geoworld_cli.training.sft import SFTConfig
+
+    assert (SFTConfig().lr, GRLConfig().lr) == (4.25e-4, 2e-4)
+    assert (SFTConfig().constant_steps, GRLConfig().constant_steps) == (1800, 400)
+    fields = {f.name: f for f in __import__("dataclasses").fields(GRLConfig)}
+    base = {f.name: f for f in __import__("dataclasses").fields(Optimiser)}
+    assert fields["lr"].metadata["help"] == base["lr"].metadata["help"]
+    # the anti-collapse defaults are those of the loss (training/config.py avoids torch)
+    assert SFTConfig().temperature == AntiCollapse.temperature
+    assert SFTConfig().variance_floor == AntiCollapse.variance_floor
+
+
+def _help(*cmd: str) -> str:
+    res = runner.invoke(app, [*cmd, "--help"], env={"COLUMNS": "200", "TERM": "dumb"})
+    assert res.exit_code == 0, res.output
+    return re.sub(r"[\s│]+", " ", res.output)
+
+
+def test_help_shows_real_defaults_and_choices():
+    sft = _help("sft")
+    assert "--lr <float> Peak learning rate (constant phase). [default: 0.000425]" in sft
+    assert "<paper|anticollapse>" in sft and "[default: paper]" in sft
+    assert "<hyperbolic|euclidean>" in sft and "--lambda" in sft
+    assert "[default: no-amp]" in sft and "--learn-curvature --fixed-curvature" in sft
+    grl = _help("grl")
+    assert "[default: 0.0002]" in grl and "<slack|hinge>" in grl
+    plan = _help("plan")
+    assert "-T <list[int]>" in plan and "[default: 3]" in plan
+    assert "<tree|dedup|none>" in plan and "[default: 800]" in plan
+    assert "--restrict-to-task --all-actions" in plan and "<cem|exhaustive|" in plan
+    extract = _help("extract")
+    assert "<crosstask|coin|synthetic>" in extract and "[default: synthetic]" in extract
+    assert "--split-file" in extract and "[default: 32]" in extract
+
+
+# ------------------------------------------------------------ adding a setting is one edit
+@dataclass
+class ToyConfig:
+    steps: int = setting(3, "Steps.")
+    style: Literal["plain", "fancy"] = setting("plain", "Look of the output.")
+    new_knob: float = setting(0.25, "The one added setting.")  # the one edit
+
+    def validate(self) -> None:
+        pass
+
+
+def _toy_app(seen: dict) -> typer.Typer:
+    toy = typer.Typer()
+
+    @toy.command("toy")
+    @config_options(ToyConfig)
+    def command(config: ConfigOpt = None, *, given: Given) -> None:
+        """A toy stage."""
+        seen["cfg"] = stage_config(ToyConfig, config, "toy", given)
+
+    @toy.command("other")
+    def other() -> None:
+        """Keeps typer from collapsing the app into one command."""
+
+    return toy
+
+
+def test_adding_a_setting_is_one_edit(tmp_path: Path):
+    seen: dict = {}
+    toy = _toy_app(seen)
+    res = runner.invoke(toy, ["toy", "--help"], env={"COLUMNS": "200"})
+    text = re.sub(r"[\s│]+", " ", res.output)
+    assert "--new-knob <float> The one added setting. [default: 0.25]" in text
+    assert "<plain|fancy>" in text
+    # the recipe reader knows it, the command line overrides it, the default stays below both
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[toy]\nnew_knob = 0.5\nsteps = 7\n")
+    assert runner.invoke(toy, ["toy", "--config", str(recipe)]).exit_code == 0
+    assert (seen["cfg"].new_knob, seen["cfg"].steps) == (0.5, 7)
+    args = ["toy", "--config", str(recipe), "--new-knob", "2", "--style", "fancy"]
+    assert runner.invoke(toy, args).exit_code == 0
+    assert (seen["cfg"].new_knob, seen["cfg"].steps, seen["cfg"].style) == (2.0, 7, "fancy")
+    assert runner.invoke(toy, ["toy"]).exit_code == 0 and seen["cfg"].new_knob == 0.25
+    # a bad choice is the recipe reader's one-line error
+    res = runner.invoke(toy, ["toy", "--style", "loud"])
+    assert res.exit_code != 0
+    # and the dumped config (what the stage hashes and writes to config/<stage>.json) has it
+    assert json.loads(json.dumps(to_jsonable(seen["cfg"])))["new_knob"] == 0.25
+
+
+def test_a_field_without_help_is_refused():
+    @dataclass
+    class NoHelp:
+        x: int = 1
+
+    with pytest.raises(TypeError, match="NoHelp.x has no help"):
+        config_options(NoHelp)(lambda *, given: None)
+
+
+def test_options_not_given_leave_the_recipe_alone(tmp_path: Path, monkeypatch):
+    import geoworld_cli.training.sft as sft_module
+
+    seen = {}
+
+    def fake_run_sft(rd, cfg, **kw):
+        seen["cfg"] = cfg
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sft_module, "run_sft", fake_run_sft)
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[sft]\nlr = 0.001\nbatch_size = 8\namp = true\nseed = 3\n")
+    args = ["sft", "--run", str(tmp_path / "run"), "--config", str(recipe)]
+    res = runner.invoke(app, [*args, "--batch-size", "16", "--seed", "0"])
+    assert res.exit_code == 130
+    cfg = seen["cfg"]
+    # typed 0 (the default's value) still wins: what counts is where a value came from
+    assert (cfg.lr, cfg.batch_size, cfg.amp, cfg.seed, cfg.lam) == (0.001, 16, True, 0, 0.5)
+
+
+# ------------------------------------------------------------------- the demo's budgets
+def test_pipelines_demo_toml_says_what_the_demo_preset_does():
+    from geoworld_cli.data.synthetic.presets import SynthConfig
+    from geoworld_cli.demo import PRESETS
+    from geoworld_cli.planning.config import PlanConfig
+    from geoworld_cli.training.grl import GRLConfig
+    from geoworld_cli.training.sft import SFTConfig
+
+    recipe = tomllib.loads((ROOT / "pipelines" / "demo.toml").read_text())
+    budget = PRESETS["demo"]
+    tables = budget.tables()
+    assert recipe["demo"]["preset"] == "demo" and recipe["demo"]["encoder"] == budget.encoder
+    assert recipe["extract"] == tables["extract"]
+    out = {"out": "x"}
+    for stage, cls, extra in (
+        ("synth", SynthConfig, out),
+        ("sft", SFTConfig, {}),
+        ("grl", GRLConfig, {}),
+        ("plan", PlanConfig, {}),
+    ):
+        from_toml = build_config(cls, {**recipe[stage], **extra})
+        from_budget = build_config(cls, {**tables[stage], **extra})
+        assert to_jsonable(from_toml) == to_jsonable(from_budget), stage

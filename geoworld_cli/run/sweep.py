@@ -29,14 +29,12 @@ from typing import Any
 from geoworld_cli.errors import ConfigError
 
 STAGES = ("sft", "grl", "plan")
-#: CLI option spellings accepted for config fields.
-ALIASES = {"lambda": "lam"}
 STATE_FILE = "sweep.json"
 RECIPE_FILE = "sweep.toml"
 
 
-def stage_fields(stage: str) -> set[str]:
-    """The config fields of a sweepable stage."""
+def stage_class(stage: str) -> type:
+    """The config dataclass of a sweepable stage."""
     if stage == "sft":
         from geoworld_cli.training.sft import SFTConfig as cls
     elif stage == "grl":
@@ -45,7 +43,24 @@ def stage_fields(stage: str) -> set[str]:
         from geoworld_cli.planning.config import PlanConfig as cls
     else:
         raise ConfigError(f"sweep: stage {stage!r} is not sweepable; expected sft, grl or plan")
-    return {f.name for f in dataclasses.fields(cls)}
+    return cls
+
+
+def stage_fields(stage: str) -> set[str]:
+    """The config fields of a sweepable stage."""
+    return {f.name for f in dataclasses.fields(stage_class(stage))}
+
+
+def option_spellings(stage: str) -> dict[str, str]:
+    """CLI spellings of a stage's fields that differ from the field name (``lambda`` → ``lam``),
+    read from the fields' own flags (``config.setting``)."""
+    out = {}
+    for f in dataclasses.fields(stage_class(stage)):
+        for flag in f.metadata.get("flags", ()):
+            name = flag.split("/")[0]
+            if name.startswith("--") and name[2:].replace("-", "_") != f.name:
+                out[name[2:]] = f.name
+    return out
 
 
 def normalise_key(key: str) -> str:
@@ -53,8 +68,8 @@ def normalise_key(key: str) -> str:
     stage, sep, name = key.strip().partition(".")
     if not sep or not name:
         raise ConfigError(f"sweep: {key!r} is not of the form <stage>.<field>, e.g. sft.lam")
-    name = ALIASES.get(name, name).replace("-", "_")
     fields = stage_fields(stage)
+    name = option_spellings(stage).get(name, name).replace("-", "_")
     if name not in fields:
         raise ConfigError(
             f"sweep: {stage} has no setting {name!r}; expected one of " + ", ".join(sorted(fields))

@@ -80,8 +80,6 @@ def field_options(cls: type) -> list[tuple[str, inspect.Parameter]]:
         if metavar:
             kw["metavar"] = metavar
         default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-        if isinstance(default, tuple | list):  # Typer shows sequences item by item
-            default = type(default)(default)
         option = typer.Option(*flags, **kw)
         param = inspect.Parameter(
             f.name,
@@ -136,7 +134,7 @@ def config_options(cls: type, exclude: tuple[str, ...] = ()) -> Callable[[Callab
 
 def _from_command_line(context: Any, name: str) -> bool:
     source = context.get_parameter_source(name)
-    return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT", "PROMPT")
+    return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT")
 
 
 def field_help(cls: type, name: str) -> str:

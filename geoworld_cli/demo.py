@@ -115,6 +115,14 @@ class Budget:
     synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
     seeds: int = 1
 
+    def with_options(self, cfg: DemoConfig) -> Budget:
+        """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
+        keys = ("encoder", "model_preset", "sft_steps", "grl_steps", "samples", "elites")
+        given = {k: getattr(cfg, k) for k in (*keys, "iterations", "seeds") if getattr(cfg, k)}
+        if cfg.horizons:
+            given["horizons"] = tuple(cfg.horizons)
+        return dataclasses.replace(self, **given)
+
     def tables(self) -> dict[str, dict[str, Any]]:
         """The recipe tables of the stages this budget sets (what pipelines/demo.toml says for
         the ``demo`` preset; the demo adds seeds, geometry, data paths and the device)."""
@@ -237,12 +245,9 @@ def run_demo(
     from geoworld_cli.training.sft import SFTConfig, run_sft
 
     cfg.validate()
-    budget = PRESETS[cfg.preset]
-    horizons = list(cfg.horizons or budget.horizons)
-    model_preset = cfg.model_preset or budget.model_preset
-    samples = cfg.samples or budget.samples
-    elites = cfg.elites or budget.elites
-    iterations = cfg.iterations or budget.iterations
+    budget = PRESETS[cfg.preset].with_options(cfg)
+    tables = budget.tables()
+    horizons = list(budget.horizons)
     report = reporter or (lambda event, name, info: None)
     started = time.time()
     result = DemoResult(root=root, preset=cfg.preset, seconds=0.0)
@@ -261,7 +266,7 @@ def run_demo(
     demo_run = RunDir(root)
     data_dir = root / "data"
     base = RunDir(root / "base")
-    seeds = [cfg.seed + k for k in range(cfg.seeds or budget.seeds)]
+    seeds = [cfg.seed + k for k in range(budget.seeds)]
     model_runs = {
         (g, seed): RunDir(root / f"{g}-s{seed}", source=base) for seed in seeds for g in GEOMETRIES
     }
@@ -281,31 +286,22 @@ def run_demo(
             "method": "cem",
             "checkpoint": checkpoint,
             "horizons": hs,
-            "samples": samples,
-            "elites": elites,
-            "iterations": iterations,
+            **tables["plan"],
             "seed": seed,
             "split": split,
             "prior_weight": prior_weight,
         }
 
     def body(ctx):
-        synth_cfg = make_config(
-            {
-                "preset": budget.synth_preset,
-                "seed": cfg.seed,
-                "out": str(data_dir),
-                **dict(budget.synth),
-            }
-        )
+        synth_cfg = make_config({**tables["synth"], "seed": cfg.seed, "out": str(data_dir)})
         step(
             "synth",
             data_dir,
             lambda: run_synth(synth_cfg, force=force),
             skipped_of=lambda r: r.rendered == 0,
         )
-        encoder = resolve_encoder(cfg.encoder or budget.encoder)
-        extract_values = {"dataset": "synthetic", "data_root": str(data_dir), "encoder": encoder}
+        encoder = resolve_encoder(budget.encoder)
+        extract_values = {**tables["extract"], "data_root": str(data_dir), "encoder": encoder}
         if encoder == "efficientnet-lite0":
             # ~50 frames/s on 2 cores: one frame per observation keeps the demo in budget.
             extract_values.update(obs="image", frames=1)
@@ -320,32 +316,14 @@ def run_demo(
                 plan(base, f"plan {method} {split}", values)
         for (geometry, seed), run in model_runs.items():
             common = {"seed": seed, "device": "cpu", "objective": cfg.objective}
-            sft_cfg = build_config(
-                SFTConfig,
-                {
-                    "geometry": geometry,
-                    "preset": model_preset,
-                    "max_steps": cfg.sft_steps or budget.sft_steps,
-                    "batch_size": budget.batch_size,
-                    **common,
-                },
-                source="demo",
-            )
+            sft_values = {**tables["sft"], "geometry": geometry, **common}
+            sft_cfg = build_config(SFTConfig, sft_values, source="demo")
             step(
                 f"sft {geometry} s{seed}",
                 run.root,
                 lambda r=run, c=sft_cfg: run_sft(r, c, force=force, progress=progress),
             )
-            grl_cfg = build_config(
-                GRLConfig,
-                {
-                    "max_steps": cfg.grl_steps or budget.grl_steps,
-                    "batch_size": budget.batch_size,
-                    "horizon": max(horizons),
-                    **common,
-                },
-                source="demo",
-            )
+            grl_cfg = build_config(GRLConfig, {**tables["grl"], **common}, source="demo")
             step(
                 f"grl {geometry} s{seed}",
                 run.root,

@@ -216,3 +216,64 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
         from_toml = build_config(cls, {**recipe[stage], **extra})
         from_budget = build_config(cls, {**tables[stage], **extra})
         assert to_jsonable(from_toml) == to_jsonable(from_budget), stage
+
+
+#: Hash of the (stage, config hash) list run_demo builds per case, computed on c65bdf5 (the
+#: 13-argument positional budgets): the demo's budgets, declared once, build the same stages.
+DEMO_STAGE_HASHES = {
+    "test": "743d973e2199e433",
+    "demo": "6fa9fff893f4ce01",
+    "benchmark": "041f33a4335660d6",
+    "demo-options": "3e74ae6281c6da5b",
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEMO_STAGE_HASHES))
+def test_demo_builds_the_stage_configs_of_before(case, tmp_path, monkeypatch):
+    import types
+
+    import geoworld_cli.analysis.landscape as landscape
+    import geoworld_cli.data.synthetic as synthetic
+    import geoworld_cli.demo as demo
+    import geoworld_cli.evaluation.evaluate as evaluate
+    import geoworld_cli.extraction.stage as extraction
+    import geoworld_cli.planning.planner as planner
+    import geoworld_cli.run as run
+    import geoworld_cli.training.grl as grl
+    import geoworld_cli.training.sft as sft
+
+    built = []
+
+    def fake(name):
+        def runner(*args, **kw):
+            cfg = [a for a in args if hasattr(a, "__dataclass_fields__")][-1]
+            built.append((name, config_hash(cfg)))
+            done = types.SimpleNamespace(skipped=True, summary={"metrics": {"sr": 1.0}})
+            return types.SimpleNamespace(
+                sets=[done], skipped=True, rendered=0, markdown="", json_path=None, files={}
+            )
+
+        return runner
+
+    for module, name in (
+        (synthetic, "run_synth"), (extraction, "run_extract"), (sft, "run_sft"),
+        (grl, "run_grl"), (planner, "run_plan"), (evaluate, "run_evaluate"),
+        (landscape, "run_landscape"),
+    ):  # fmt: skip
+        monkeypatch.setattr(module, name, fake(name.removeprefix("run_")))
+
+    def execute(rd, key, cfg, inputs, body, force=False):
+        body(types.SimpleNamespace(out=tmp_path / "out"))
+
+    (tmp_path / "out").mkdir()
+    monkeypatch.setattr(run, "execute_stage", execute)
+    monkeypatch.chdir(tmp_path)
+    options = {"horizons": [3], "sft_steps": 7, "samples": 50, "model_preset": "small"}
+    options |= {"seeds": 1, "encoder": "pixels"}
+    cfg = (
+        demo.DemoConfig(preset="demo", **options)
+        if case == "demo-options"
+        else demo.DemoConfig(preset=case)
+    )
+    demo.run_demo(Path("d"), cfg)
+    assert config_hash(built) == DEMO_STAGE_HASHES[case]

@@ -13,20 +13,7 @@ look), ``draw`` (drawing primitives and slots), ``render`` (numpy renderer), ``e
 
 Reading a generated dataset back is not done here: its annotations are in the real layouts, so
 ``geoworld_cli.data.loader.load_dataset("synthetic", folder)`` reads them with the CrossTask or
-COIN reader like any dataset; only the true world (``World.load``) is read by this package.
+COIN reader like any dataset; only the true world (``world.World.load``) is read by this package.
+
+This file imports nothing, so reading a config (``presets.SynthConfig``) stays light.
 """
-
-from geoworld_cli.world.difficulty import difficulty_report
-from geoworld_cli.world.pipeline import SynthResult, run_synth
-from geoworld_cli.world.presets import PRESETS, SynthConfig, make_config
-from geoworld_cli.world.world import World
-
-__all__ = [
-    "PRESETS",
-    "SynthConfig",
-    "SynthResult",
-    "World",
-    "difficulty_report",
-    "make_config",
-    "run_synth",
-]

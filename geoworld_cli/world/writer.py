@@ -291,5 +291,5 @@ def readme(plan: DatasetPlan) -> str:
         "every video, with the video's action ids in annotation order.\n"
         "- `synth.json`: the configuration that wrote this folder (rerunning the same command "
         "resumes or does nothing).\n\n"
-        "Load the oracle with `geoworld_cli.world.World.load(<this folder>)`.\n"
+        "Load the oracle with `geoworld_cli.world.world.World.load(<this folder>)`.\n"
     )

@@ -81,7 +81,8 @@ def test_path_like_crosstask_ids_are_refused(probe, tmp_path: Path, where: str, 
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory) -> Path:
-    from geoworld_cli.world import make_config, run_synth
+    from geoworld_cli.world.pipeline import run_synth
+    from geoworld_cli.world.presets import make_config
 
     out = tmp_path_factory.mktemp("synthetic") / "data"
     run_synth(make_config(overrides={"out": out, "preset": "test", "layout": "coin"}))

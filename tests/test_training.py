@@ -26,7 +26,7 @@ from geoworld_cli.data import features as fs
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.run import RunDir, execute_stage
-from geoworld_cli.training import trainer as tr
+from geoworld_cli.run.artifacts import TRAINER_STATE_FILE
 from geoworld_cli.training.data import (
     build_training_data,
     build_window_set,
@@ -36,8 +36,16 @@ from geoworld_cli.training.data import (
     video_windows,
 )
 from geoworld_cli.training.grl import GRLConfig, run_grl
+from geoworld_cli.training.metrics_log import MetricsLog
 from geoworld_cli.training.settings import settings_from
 from geoworld_cli.training.sft import SFTConfig, run_sft
+from geoworld_cli.training.state import (
+    STATE_FORMAT,
+    check_state_matches,
+    load_trainer_state,
+    save_trainer_state,
+)
+from geoworld_cli.training.trainer import KILL_ENV, NonFiniteError
 
 REPO = Path(__file__).resolve().parents[1]
 D = 16
@@ -170,7 +178,7 @@ def subprocess_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
     env["OMP_NUM_THREADS"] = "1"
-    for key in (tr.KILL_ENV, "WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+    for key in (KILL_ENV, "WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(key, None)
     return env
 
@@ -295,12 +303,12 @@ def test_trainer_state_round_trip_continues_bit_exactly(tmp_path):
     for _ in range(3):
         step(net, opt)
     gen = torch.Generator().manual_seed(5)
-    tr.save_trainer_state(
+    save_trainer_state(
         tmp_path / "s.safetensors", model=net, optimizer=opt, step=3, resume_key="k",
         rng={"rng.sampler": gen.get_state()}, meta={"world_size": 1},
     )  # fmt: skip
     twin = copy.deepcopy(net)
-    state = tr.load_trainer_state(tmp_path / "s.safetensors")
+    state = load_trainer_state(tmp_path / "s.safetensors")
     assert state.step == 3 and state.resume_key == "k"
     twin.load_state_dict(state.model_state())
     twin_opt = torch.optim.AdamW(twin.parameters(), lr=1e-2, fused=True)
@@ -316,22 +324,22 @@ def test_trainer_state_round_trip_continues_bit_exactly(tmp_path):
         torch.randint(100, (5,), generator=g2), torch.randint(100, (5,), generator=gen)
     )
     with safe_open(str(tmp_path / "s.safetensors"), framework="pt") as f:
-        assert f.metadata()["format"] == tr.STATE_FORMAT  # JSON metadata, no pickle
+        assert f.metadata()["format"] == STATE_FORMAT  # JSON metadata, no pickle
 
 
 def test_state_mismatch_and_damaged_files_are_clear_errors(tmp_path):
     net = torch.nn.Linear(3, 4)
     with pytest.raises(RunError, match=r"shape mismatch weight \(5, 3\)"):
-        tr.check_state_matches(net, {"weight": torch.zeros(5, 3), "bias": torch.zeros(4)}, "x")
+        check_state_matches(net, {"weight": torch.zeros(5, 3), "bias": torch.zeros(4)}, "x")
     with pytest.raises(RunError, match="missing bias"):
-        tr.check_state_matches(net, {"weight": torch.zeros(4, 3)}, "x")
+        check_state_matches(net, {"weight": torch.zeros(4, 3)}, "x")
     (tmp_path / "bad.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(RunError, match="not a readable trainer state"):
-        tr.load_trainer_state(tmp_path / "bad.safetensors")
+        load_trainer_state(tmp_path / "bad.safetensors")
 
 
 def test_metrics_log_truncates_and_drops_a_cut_line(tmp_path):
-    log = tr.MetricsLog(tmp_path / "m.jsonl")
+    log = MetricsLog(tmp_path / "m.jsonl")
     for s in (2, 4, 6):
         log.append({"step": s, "loss": float(s)})
     with open(tmp_path / "m.jsonl", "a") as f:
@@ -383,7 +391,7 @@ def test_sft_end_to_end_metrics_summary_and_skip(tmp_path, base_run):
     assert [r["step"] for r in fresh if r["split"] == "val"] == sorted(
         {s for s in range(1, 5) if s % per_epoch == 0} | {4}
     )
-    assert tr.load_trainer_state(out / tr.STATE_FILE).step == 4
+    assert load_trainer_state(out / TRAINER_STATE_FILE).step == 4
 
 
 def test_sft_learns_on_the_synthetic_world(tmp_path, base_run):
@@ -405,13 +413,13 @@ def test_sigkill_resume_matches_uninterrupted_run(tmp_path, base_run):
     def cli(run: Path, kill_at: int | None = None) -> subprocess.CompletedProcess:
         env = subprocess_env()
         if kill_at:
-            env[tr.KILL_ENV] = str(kill_at)
+            env[KILL_ENV] = str(kill_at)
         cmd = [sys.executable, "-m", "geoworld_cli", "sft", "--run", str(run), *args]
         return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
 
     killed = cli(tmp_path / "killed", kill_at=12)
     assert killed.returncode == -9, killed.stderr
-    state = tr.load_trainer_state(tmp_path / "killed" / "sft" / tr.STATE_FILE)
+    state = load_trainer_state(tmp_path / "killed" / "sft" / TRAINER_STATE_FILE)
     assert state.step == 10  # checkpoints at 5 and 10; killed after step 12
     assert max(r["step"] for r in metrics(tmp_path / "killed/sft/metrics.jsonl")) == 12
     assert RunDir(tmp_path / "killed").record("sft")["status"] == "running"
@@ -433,8 +441,6 @@ def test_sigkill_resume_matches_uninterrupted_run(tmp_path, base_run):
 
 
 def test_nonfinite_loss_stops_with_the_step_and_writes_no_nan(tmp_path, base_run):
-    from geoworld_cli.training.trainer import NonFiniteError
-
     run = new_run(tmp_path, base_run)
     cfg = sft_cfg(lr=1e30, start_lr=1e30, max_steps=10, checkpoint_every=1, grad_clip=0.0)
     with pytest.raises(NonFiniteError, match=r"non-finite .* at step (\d+)") as info:
@@ -446,7 +452,7 @@ def test_nonfinite_loss_stops_with_the_step_and_writes_no_nan(tmp_path, base_run
     model_file = run.path("sft", "model.safetensors")
     if model_file.exists():  # written for an earlier step: finite, and from before the failure
         assert all(torch.isfinite(t).all() for t in model_tensors(model_file).values())
-        assert tr.load_trainer_state(run.path("sft", tr.STATE_FILE)).step < failed_step
+        assert load_trainer_state(run.path("sft", TRAINER_STATE_FILE)).step < failed_step
     # with a retry allowed it restarts once from the last checkpoint, then gives up
     cfg2 = sft_cfg(lr=1e30, start_lr=1e30, max_steps=10, grad_clip=0.0, nonfinite_retries=1)
     with pytest.raises(NonFiniteError, match="at step"):
@@ -457,7 +463,6 @@ def test_one_nan_is_retried_from_the_last_checkpoint(tmp_path, base_run, monkeyp
     """A NaN loss at step 5 only: without retries the run stops naming step 5; with one retry
     it restarts from the checkpoint of step 4 with other batches and finishes."""
     from geoworld_cli.training import sft as sft_module
-    from geoworld_cli.training.trainer import NonFiniteError
 
     real = sft_module._sft_step_loss
 

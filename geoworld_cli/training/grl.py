@@ -18,8 +18,10 @@ import torch
 
 from geoworld_cli.config import check, check_between
 from geoworld_cli.errors import ConfigError, RunError
+from geoworld_cli.run.artifacts import MODEL_FILE, SUMMARY_FILE
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
+from geoworld_cli.training.distributed import DistContext, init_distributed, run_stage_on_ranks
 from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, grl_terms
 from geoworld_cli.training.objectives import (
     ObjectiveName,
@@ -28,17 +30,13 @@ from geoworld_cli.training.objectives import (
     freeze_for_grl,
 )
 from geoworld_cli.training.settings import settings_from, validate_common
-from geoworld_cli.training.trainer import (
-    MODEL_FILE,
-    DistContext,
-    Trainer,
+from geoworld_cli.training.stage import (
     TrainingStageResult,
-    init_distributed,
     resume_key,
-    run_stage_on_ranks,
     schedule_dict,
     write_summary,
 )
+from geoworld_cli.training.trainer import Trainer
 
 STAGE = "grl"
 
@@ -187,7 +185,7 @@ def sft_objective(checkpoint: Path) -> str:
     import json
 
     try:
-        summary = json.loads((checkpoint.parent / "summary.json").read_text())
+        summary = json.loads((checkpoint.parent / SUMMARY_FILE).read_text())
     except (OSError, ValueError):
         return "anticollapse"
     value = summary.get("objective", "anticollapse") if isinstance(summary, dict) else None

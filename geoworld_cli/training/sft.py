@@ -20,6 +20,7 @@ import torch
 from geoworld_cli.config import check, check_between
 from geoworld_cli.run.rundir import RunDir
 from geoworld_cli.run.stage import StageContext
+from geoworld_cli.training.distributed import DistContext, init_distributed, run_stage_on_ranks
 from geoworld_cli.training.losses import AntiCollapse, Batch, LossTerms, sft_loss, sft_terms
 from geoworld_cli.training.objectives import (
     ObjectiveName,
@@ -28,16 +29,13 @@ from geoworld_cli.training.objectives import (
     model_overrides,
 )
 from geoworld_cli.training.settings import settings_from, validate_common
-from geoworld_cli.training.trainer import (
-    DistContext,
-    Trainer,
+from geoworld_cli.training.stage import (
     TrainingStageResult,
-    init_distributed,
     resume_key,
-    run_stage_on_ranks,
     schedule_dict,
     write_summary,
 )
+from geoworld_cli.training.trainer import Trainer
 
 STAGE = "sft"
 

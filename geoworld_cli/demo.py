@@ -33,6 +33,7 @@ from typing import Any, Literal
 
 from geoworld_cli.config import build_config, check, check_between, check_seed
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
+from geoworld_cli.run.artifacts import RESULTS_MD_FILE, SUMMARY_FILE
 
 GEOMETRIES = ("hyperbolic", "euclidean")
 BASELINES = ("random", "retrieval", "oracle")
@@ -350,8 +351,8 @@ def run_demo(
         result.prior_selection = selection
         result.plots = {k: v for k, v in land.files.items() if str(v).endswith(".png")}
         result.seconds = time.time() - started
-        atomic_write_json(ctx.out / "summary.json", result.to_dict())
-        atomic_write_text(ctx.out / "results.md", result.markdown)
+        atomic_write_json(ctx.out / SUMMARY_FILE, result.to_dict())
+        atomic_write_text(ctx.out / RESULTS_MD_FILE, result.markdown)
         return result.to_dict()
 
     # The demo's own record always re-executes (its sub-stages decide what to skip).

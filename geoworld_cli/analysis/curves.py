@@ -22,8 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-METRICS_FILE = "metrics.jsonl"
-CURVES_FILE = "curves.png"
+from geoworld_cli.run.artifacts import CURVES_FILE, METRICS_FILE
+
 TENSORBOARD_DIR = "tensorboard"
 #: Set to 1 (``geoworld sft/grl --tensorboard``) to write TensorBoard events at the stage end.
 TENSORBOARD_ENV = "GEOWORLD_TENSORBOARD"

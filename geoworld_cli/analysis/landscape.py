@@ -49,6 +49,7 @@ from torch import Tensor
 from geoworld_cli.analysis.config import LandscapeConfig
 from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
+from geoworld_cli.run.artifacts import METRICS_FILE, RESULTS_FILE
 
 # ------------------------------------------------------------------------ tangent frame
 
@@ -381,7 +382,7 @@ class ModelRun:
 
 def model_runs(runs: list[RunDir], which: str) -> tuple[list[ModelRun], list[str]]:
     """The runs that have a checkpoint (``which``: auto/sft/grl), and notes on those without."""
-    from geoworld_cli.evaluation.report import checkpoint_path
+    from geoworld_cli.run.artifacts import checkpoint_path
 
     found, notes = [], []
     for run in runs:
@@ -473,7 +474,7 @@ def sr_by_horizon(runs: list[RunDir]) -> tuple[list[dict[str, Any]], str]:
     """
     from geoworld_cli.evaluation.report import build_report
 
-    results = runs[0].path("eval", "results.json")
+    results = runs[0].path("eval", RESULTS_FILE)
     report = None
     if results.is_file() and runs[0].stage_state("evaluate")[0] == "up to date":
         saved = json.loads(results.read_text())
@@ -499,7 +500,7 @@ def metrics_paths(run: RunDir) -> dict[str, Path | None]:
     out: dict[str, Path | None] = {}
     for stage in ("sft", "grl"):
         try:
-            path = run.find(stage).path(stage, "metrics.jsonl")
+            path = run.find(stage).path(stage, METRICS_FILE)
         except RunError:
             path = None
         out[stage] = path if path is not None and path.is_file() else None
@@ -517,10 +518,10 @@ def stage_inputs(runs: list[RunDir], models: list[ModelRun]) -> dict[str, Path]:
     for run in runs:
         for stage, path in metrics_paths(run).items():
             if path is not None:
-                inputs[f"{run.root}:{stage}/metrics.jsonl"] = path
+                inputs[f"{run.root}:{stage}/{METRICS_FILE}"] = path
         for ps in find_plan_sets(run):
             inputs[f"{run.root}:{ps.key}"] = ps.folder
-    inputs[f"{runs[0].root}:eval/results.json"] = runs[0].path("eval", "results.json")
+    inputs[f"{runs[0].root}:eval/{RESULTS_FILE}"] = runs[0].path("eval", RESULTS_FILE)
     return inputs
 
 

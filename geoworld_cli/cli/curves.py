@@ -58,7 +58,6 @@ def curves(
     there too) and writes one PNG per stage.
     """
     from geoworld_cli.analysis.curves import (
-        METRICS_FILE,
         TENSORBOARD_DIR,
         plot_curves,
         read_metrics,
@@ -68,6 +67,7 @@ def curves(
     from geoworld_cli.cli.common import open_run
     from geoworld_cli.cli.tables import summary_table
     from geoworld_cli.errors import ConfigError, RunError
+    from geoworld_cli.run.artifacts import METRICS_FILE
 
     paths = list(run) if run else [DEFAULT_RUN]
     stages = list(stage) if stage else ["sft", "grl"]

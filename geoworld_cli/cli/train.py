@@ -186,6 +186,7 @@ def _is_main_process() -> bool:
 
 def _print_summary(result: Any, run: Any, as_json: bool) -> None:
     from geoworld_cli.cli.tables import summary_table
+    from geoworld_cli.run.artifacts import CURVES_FILE
 
     if not _is_main_process():
         return
@@ -217,7 +218,7 @@ def _print_summary(result: Any, run: Any, as_json: bool) -> None:
             "-" if train.get("resumed_from") is None else str(train["resumed_from"]),
         ),
         ("checkpoint", result.checkpoint),
-        ("curves", str(Path(result.checkpoint).with_name("curves.png"))),
+        ("curves", str(Path(result.checkpoint).with_name(CURVES_FILE))),
     ]
     for name, value in rows:
         table.add_row(name, value)

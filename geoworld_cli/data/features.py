@@ -33,11 +33,16 @@ import pyarrow.parquet as pq
 
 from geoworld_cli.data.types import Episode, ProcedureDataset
 from geoworld_cli.errors import RunError
+from geoworld_cli.run.artifacts import (
+    DATASET_TABLE_FILE,
+    FAILURES_TABLE_FILE,
+    INFO_FILE,
+    VIDEOS_TABLE_FILE,
+)
 from geoworld_cli.run.atomic import atomic_path, atomic_write_json
 
 FORMAT = 1
 META_KEY = b"geoworld"
-INFO_FILE = "info.json"
 FEATURES_DIR = "features"
 SHARDS_DIR = "shards"
 PART_PREFIX = "part-"
@@ -312,10 +317,10 @@ class FeatureStore:
                     )
                 )
         features = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)
-        with _damaged_part(root / "videos.parquet"):
-            videos = pq.read_table(root / "videos.parquet")
-        with _damaged_part(root / "failures.parquet"):
-            fail_table = pq.read_table(root / "failures.parquet")
+        with _damaged_part(root / VIDEOS_TABLE_FILE):
+            videos = pq.read_table(root / VIDEOS_TABLE_FILE)
+        with _damaged_part(root / FAILURES_TABLE_FILE):
+            fail_table = pq.read_table(root / FAILURES_TABLE_FILE)
             failures = dict(
                 zip(
                     fail_table.column("video_id").to_pylist(),
@@ -400,7 +405,7 @@ class FeatureStore:
         """The dataset (with split labels) that was extracted, from ``dataset.parquet``."""
         from geoworld_cli.data.table import load_dataset_table
 
-        return load_dataset_table(self.root / "dataset.parquet")
+        return load_dataset_table(self.root / DATASET_TABLE_FILE)
 
     # ------------------------------------------------------------------ helpers
     def _row(self, key: Key) -> int:

@@ -16,6 +16,7 @@ from geoworld_cli.config import check, check_between, check_seed
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
+from geoworld_cli.run.artifacts import RESULTS_FILE, RESULTS_MD_FILE
 
 STAGE_KEY = "evaluate"
 OUT_DIR = "eval"
@@ -120,15 +121,15 @@ def run_evaluate(
             split=cfg.split,
         )
         report["split"] = cfg.split
-        atomic_write_json(ctx.out / "results.json", report)
-        atomic_write_text(ctx.out / "results.md", render_markdown(report))
+        atomic_write_json(ctx.out / RESULTS_FILE, report)
+        atomic_write_text(ctx.out / RESULTS_MD_FILE, render_markdown(report))
         return {
             "rows": [row["label"] for row in report["rows"]],
             "horizons": report["horizons"],
             "miou_mode": cfg.miou,
             "macc_mode": cfg.macc,
-            "results_md": str(ctx.out / "results.md"),
-            "results_json": str(ctx.out / "results.json"),
+            "results_md": str(ctx.out / RESULTS_MD_FILE),
+            "results_json": str(ctx.out / RESULTS_FILE),
         }
 
     default_dir = OUT_DIR if cfg.split == "test" else f"{OUT_DIR}-{cfg.split}"
@@ -136,7 +137,7 @@ def run_evaluate(
     key = STAGE_KEY if cfg.split == "test" else f"{STAGE_KEY}.{cfg.split}"
     outcome = execute_stage(target, key, cfg, inputs, body, force=force, out_dir=out_dir)
     out = target.path(out_dir)
-    md_path, json_path = out / "results.md", out / "results.json"
+    md_path, json_path = out / RESULTS_MD_FILE, out / RESULTS_FILE
     report = json.loads(json_path.read_text())
     return EvaluateResult(
         skipped=outcome.skipped,

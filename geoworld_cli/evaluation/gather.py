@@ -27,15 +27,13 @@ from typing import Any
 import numpy as np
 
 from geoworld_cli.errors import DataError, RunError
-from geoworld_cli.run.artifacts import MODEL_FILE
+from geoworld_cli.run.artifacts import PLANS_FILE, SUMMARY_FILE, checkpoint_path
 from geoworld_cli.run.rundir import RunDir
 
 #: ``plan.<method>-<checkpoint>-T<h>``; method and checkpoint are lower-case words; a method
 #: ending in ``_task`` had its candidates restricted to the episode's task, one ending in
 #: ``_prior`` (after any ``_task``) scored its plans with a step-transition prior.
 PLAN_KEY = re.compile(r"^plan\.(?P<method>[a-z0-9_]+)-(?P<checkpoint>[a-z0-9_]+)-T(?P<h>\d+)$")
-
-#: The model file the sft and grl stages write (``training/trainer.py`` MODEL_FILE).
 
 TASK_SUFFIX = "_task"
 PRIOR_SUFFIX = "_prior"
@@ -93,7 +91,7 @@ class PlanSet:
 
     @property
     def plans_path(self) -> Path:
-        return self.folder / "plans.parquet"
+        return self.folder / PLANS_FILE
 
     @property
     def uses_model(self) -> bool:
@@ -147,7 +145,7 @@ def run_name(run: RunDir) -> str:
 
 
 def _summary(folder: Path) -> dict[str, Any]:
-    path = folder / "summary.json"
+    path = folder / SUMMARY_FILE
     if not path.is_file():
         return {}
     try:
@@ -224,7 +222,7 @@ def run_geometry(run: RunDir, plan_set: PlanSet | None = None) -> str:
     """
     candidates: list[tuple[str, Any]] = []
     if plan_set is not None:
-        summary = plan_set.folder / "summary.json"
+        summary = plan_set.folder / SUMMARY_FILE
         if summary.is_file():
             try:
                 candidates.append((str(summary), json.loads(summary.read_text()).get("geometry")))
@@ -258,17 +256,6 @@ def _config_geometry(config: Any) -> Any:
         return config["geometry"]
     model = config.get("model")
     return model.get("geometry") if isinstance(model, dict) else None
-
-
-def checkpoint_path(run: RunDir, stage: str) -> Path | None:
-    """``RUN/<stage>/model.safetensors`` of the run where ``stage`` completed (this run or its
-    --from source), or None when the stage has not completed or left no model file."""
-    try:
-        owner = run.find(stage)
-    except RunError:
-        return None
-    path = owner.path(stage, MODEL_FILE)
-    return path if path.is_file() else None
 
 
 def _checkpoint_geometry(run: RunDir) -> str:

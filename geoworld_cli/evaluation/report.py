@@ -52,7 +52,6 @@ from geoworld_cli.evaluation.gather import (
     PlanTable,
     Row,
     build_rows,
-    checkpoint_path,
     find_plan_sets,
     load_plans,
     row_label,
@@ -60,6 +59,7 @@ from geoworld_cli.evaluation.gather import (
     run_name,
 )
 from geoworld_cli.evaluation.render import render_markdown
+from geoworld_cli.run.artifacts import checkpoint_path
 from geoworld_cli.run.rundir import RunDir
 
 __all__ = [

@@ -54,6 +54,12 @@ from geoworld_cli.extraction.config import (
     parse_shard,
 )
 from geoworld_cli.run import RunDir, execute_stage
+from geoworld_cli.run.artifacts import (
+    DATASET_TABLE_FILE,
+    FAILURES_TABLE_FILE,
+    INFO_FILE,
+    VIDEOS_TABLE_FILE,
+)
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 
 STAGE = "extract"
@@ -332,7 +338,7 @@ def _full_body(
     """Compute the missing parts (all of them when ``fresh``: --force), then merge."""
     out: Path = ctx.out
     # no reader may see a half-updated store: info.json (the completion mark) goes first
-    (out / fs.INFO_FILE).unlink(missing_ok=True)
+    (out / INFO_FILE).unlink(missing_ok=True)
     feat_dir = out / fs.FEATURES_DIR
     feat_dir.mkdir(parents=True, exist_ok=True)
     if fresh:
@@ -478,10 +484,10 @@ def _summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
 def _write_tables(out: Path, w: Work, records, metas) -> int:
     from geoworld_cli.data.table import save_dataset_table
 
-    written = fs.write_video_table(out / "videos.parquet", records)
-    written += fs.write_failures_table(out / "failures.parquet", records)
-    save_dataset_table(w.dataset, out / "dataset.parquet")
-    written += (out / "dataset.parquet").stat().st_size
+    written = fs.write_video_table(out / VIDEOS_TABLE_FILE, records)
+    written += fs.write_failures_table(out / FAILURES_TABLE_FILE, records)
+    save_dataset_table(w.dataset, out / DATASET_TABLE_FILE)
+    written += (out / DATASET_TABLE_FILE).stat().st_size
     enc = _encoder_of(metas)
     cfg = w.cfg
     fs.write_info(
@@ -499,7 +505,7 @@ def _write_tables(out: Path, w: Work, records, metas) -> int:
             "config": to_jsonable(dataclasses.replace(cfg, shard=None)),
         },
     )
-    return written + (out / fs.INFO_FILE).stat().st_size
+    return written + (out / INFO_FILE).stat().st_size
 
 
 def _observation_meta(cfg: ExtractConfig) -> dict[str, Any]:

@@ -53,7 +53,7 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.device import resolve_device
-from geoworld_cli.errors import ConfigError, DataError, RunError
+from geoworld_cli.errors import ConfigError, DataError
 from geoworld_cli.planning.config import (
     MODEL_METHODS,
     PERFORMANCE_FIELDS,
@@ -61,7 +61,7 @@ from geoworld_cli.planning.config import (
 )
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
 from geoworld_cli.run import RunDir, atomic_path, atomic_write_json, execute_stage
-from geoworld_cli.run.artifacts import MODEL_FILE
+from geoworld_cli.run.artifacts import DATASET_TABLE_FILE, PLANS_FILE, SUMMARY_FILE, checkpoint_path
 
 
 @dataclass
@@ -77,7 +77,7 @@ class PlanSetResult:
 
     @property
     def plans_path(self) -> Path:
-        return self.out_dir / "plans.parquet"
+        return self.out_dir / PLANS_FILE
 
 
 @dataclass
@@ -89,16 +89,6 @@ Progress = Callable[[str, int, int], None]
 
 
 # ------------------------------------------------------------------------------ resolution
-def checkpoint_path(run: RunDir, checkpoint: str) -> Path:
-    """``<checkpoint>/model.safetensors`` of the run where that stage completed."""
-    path = run.find(checkpoint).path(checkpoint, MODEL_FILE)
-    if not path.is_file():
-        raise RunError(
-            f"{path}: the {checkpoint} checkpoint is missing; rerun `geoworld {checkpoint} --force`"
-        )
-    return path
-
-
 def load_model(path: Path, device: torch.device):
     """The world model of a checkpoint, in eval mode, float32, on ``device``."""
     from geoworld_cli.models.checkpoint import load_world_model
@@ -149,7 +139,7 @@ def validation_dataset(ds, cfg: PlanConfig, checkpoint: Path | None):
     view, val_ids = validation_view(ds, cfg.val_fraction, cfg.val_seed)
     if checkpoint is not None:
         try:
-            recorded = json.loads((checkpoint.parent / "summary.json").read_text())
+            recorded = json.loads((checkpoint.parent / SUMMARY_FILE).read_text())
         except (OSError, ValueError):
             recorded = {}
         trained = recorded.get("val_video_ids") if isinstance(recorded, dict) else None
@@ -212,12 +202,12 @@ def run_plan(
     extract_dir = run.find("extract").path("extract")
     inputs: dict[str, Path] = {"extract": extract_dir}
     if cfg.method in MODEL_METHODS:
-        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
+        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint, required=True)
     if cfg.method == "oracle":  # the true world is an input too
         from geoworld_cli.data.synthetic.world import STATES_FILE, WORLD_FILE
         from geoworld_cli.data.table import load_dataset_table
 
-        folder = world_folder(load_dataset_table(extract_dir / "dataset.parquet"))
+        folder = world_folder(load_dataset_table(extract_dir / DATASET_TABLE_FILE))
         inputs["world"] = folder / WORLD_FILE
         inputs["states"] = folder / STATES_FILE
     from geoworld_cli.evaluation.identity import plan_identity
@@ -421,7 +411,7 @@ def _plan_horizon(
         ids = planner.train_ids
         extra["retrieved"] = [ids[i] for i in extra["retrieved"].tolist()]
     meta = {"stage": key, "config": cfg.stage_config(horizon), "identity": identity, **info}
-    write_plans(out / "plans.parquet", episodes, pred, gt, e_pred, e_gt, extra, meta)
+    write_plans(out / PLANS_FILE, episodes, pred, gt, e_pred, e_gt, extra, meta)
 
     summary: dict[str, Any] = {
         "stage": key,
@@ -456,7 +446,7 @@ def _plan_horizon(
         summary["oracle_reached"] = float(extra["reached"].double().mean())
         summary["oracle_mean_valid_sequences"] = float(extra["valid_sequences"].double().mean())
         summary["oracle_ambiguous"] = float((extra["valid_sequences"] > 1).double().mean())
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / SUMMARY_FILE, summary)
     return summary
 
 
@@ -543,7 +533,7 @@ def search_gap_report(run: RunDir, checkpoint: str, horizon: int, task: bool = F
         rec = run.record(key)
         if not rec or rec.get("status") != "done":
             return None
-        paths[method] = run.path(rec.get("out_dir", f"plans/{key[5:]}"), "plans.parquet")
+        paths[method] = run.path(rec.get("out_dir", f"plans/{key[5:]}"), PLANS_FILE)
     cem, exact = read_plans(paths["cem"]), read_plans(paths["exhaustive"])
     order = {eid: i for i, eid in enumerate(exact["episode_id"])}
     if set(order) != set(cem["episode_id"]):

@@ -15,7 +15,7 @@ the literal. Layout of a run::
     RUN/sft|grl/curves.png               CURVES_FILE: the stage's training curves
     RUN/<stage>/summary.json             SUMMARY_FILE: sft, grl, each plan set, demo
     RUN/plans/<set>/plans.parquet        PLANS_FILE: one row per planned episode
-    RUN/eval/results.json                RESULTS_FILE (and results.md): the evaluation tables
+    RUN/eval/results.json, results.md    RESULTS_FILE, RESULTS_MD_FILE: the evaluation tables
 """
 
 from __future__ import annotations
@@ -53,8 +53,10 @@ CURVES_FILE = "curves.png"
 SUMMARY_FILE = "summary.json"
 #: One plan set's plans (``planning/types.py`` write_plans), parquet.
 PLANS_FILE = "plans.parquet"
-#: The evaluation's tables as JSON (``RUN/eval/``; results.md beside it).
+#: The evaluation's tables as JSON (``RUN/eval/``).
 RESULTS_FILE = "results.json"
+#: The same tables as Markdown (``RUN/eval/``; the demo writes its own in ``RUN/demo/``).
+RESULTS_MD_FILE = "results.md"
 
 
 @overload

@@ -26,11 +26,11 @@ from typing import Any
 
 from geoworld_cli import __version__
 from geoworld_cli.errors import RunBusyError, RunError
+from geoworld_cli.run.artifacts import MANIFEST_FILE
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import MISSING, path_fingerprint
 from geoworld_cli.run.provenance import code_version, keep_stale_code, recorded_input_path
 
-MANIFEST = "manifest.json"
 #: errno values meaning "this run directory cannot be written" (not "the disk is full").
 READ_ONLY_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
 
@@ -110,7 +110,7 @@ class RunDir:
 
     @property
     def manifest_path(self) -> Path:
-        return self.root / MANIFEST
+        return self.root / MANIFEST_FILE
 
     # --------------------------------------------------------------- manifest
     def read_manifest(self) -> dict[str, Any]:

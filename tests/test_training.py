@@ -628,3 +628,72 @@ def test_ddp_two_processes_match_one_process(tmp_path, base_run):
     steps = [(r["split"], r["step"]) for r in metrics(tmp_path / "ddp/sft/metrics.jsonl")]
     assert steps == [(r["split"], r["step"]) for r in metrics(tmp_path / "one/sft/metrics.jsonl")]
     assert len(steps) == len(set(steps))
+
+
+#: Keys of a metrics.jsonl record that measure wall-clock time (differ between any two runs).
+TIMING_KEYS = ("time", "samples_per_s", "ms_per_step")
+
+
+def without_timing(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in records]
+
+
+def drop_log_window(path: Path) -> None:
+    """Rewrite a trainer state as versions before the log window was checkpointed wrote it."""
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        metadata = dict(f.metadata())
+    meta = json.loads(metadata["meta"])
+    del meta["log_window"]
+    metadata["meta"] = json.dumps(meta, sort_keys=True)
+    save_file(load_file(str(path)), str(path), metadata=metadata)
+
+
+def test_resumed_metrics_rows_equal_an_uninterrupted_run(tmp_path, base_run):
+    """Killed after step 11, resumed from the checkpoint of step 10, inside the log window of
+    steps 9..12: every metrics.jsonl row (the train means of that window included) equals the
+    uninterrupted run's. A trainer state without the window (older versions) still resumes,
+    to the same weights, logging the window's row over the steps after the resume only."""
+    import shutil
+
+    args = [
+        "--preset", "tiny", "--window", "4", "--batch-size", "8", "--max-steps", "12",
+        "--warmup-steps", "2", "--constant-steps", "10", "--decay-steps", "4",
+        "--checkpoint-every", "5", "--log-every", "4", "--seed", "5", "--device", "cpu",
+        "--val-fraction", "0.25", "--no-progress", "--from", str(base_run),
+    ]  # fmt: skip
+    env = subprocess_env()
+    env[KILL_ENV] = "11"
+    cmd = [sys.executable, "-m", "geoworld_cli", "sft", "--run", str(tmp_path / "killed"), *args]
+    killed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -9, killed.stderr
+    state_path = tmp_path / "killed" / "sft" / TRAINER_STATE_FILE
+    state = load_trainer_state(state_path)
+    assert state.step == 10 and state.meta["log_window"]["steps"] == 2  # steps 9, 10 unlogged
+    shutil.copytree(tmp_path / "killed", tmp_path / "old", symlinks=True)
+    drop_log_window(tmp_path / "old" / "sft" / TRAINER_STATE_FILE)
+
+    runner = CliRunner()  # resume and the uninterrupted reference in this process
+    res = runner.invoke(app, ["sft", "--run", str(tmp_path / "killed"), *args])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["sft", "--run", str(tmp_path / "clean"), *args])
+    assert res.exit_code == 0, res.output
+    clean = metrics(tmp_path / "clean/sft/metrics.jsonl")
+    assert [(r["split"], r["step"]) for r in clean if r["split"] == "train"] == [
+        ("train", s) for s in (4, 8, 12)
+    ]
+    assert without_timing(metrics(tmp_path / "killed/sft/metrics.jsonl")) == without_timing(clean)
+
+    res = runner.invoke(app, ["sft", "--run", str(tmp_path / "old"), *args])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "old/sft/summary.json").read_text())
+    assert summary["training"]["resumed_from"] == 10
+    a = model_tensors(tmp_path / "clean/sft/model.safetensors")
+    b = model_tensors(tmp_path / "old/sft/model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    old = without_timing(metrics(tmp_path / "old/sft/metrics.jsonl"))
+    want = without_timing(clean)
+    row12 = next(i for i, r in enumerate(want) if r["split"] == "train" and r["step"] == 12)
+    assert old[:row12] + old[row12 + 1 :] == want[:row12] + want[row12 + 1 :]
+    assert old[row12]["step"] == 12 and old[row12]["loss"] != want[row12]["loss"]

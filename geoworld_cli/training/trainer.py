@@ -49,7 +49,7 @@ from geoworld_cli.run.artifacts import (
 )
 from geoworld_cli.training.distributed import DistContext
 from geoworld_cli.training.loop_api import Objective, TrainResult
-from geoworld_cli.training.metrics_log import MetricsLog
+from geoworld_cli.training.metrics_log import LogWindow, MetricsLog
 from geoworld_cli.training.progress import ProgressBar
 from geoworld_cli.training.settings import TrainerSettings
 from geoworld_cli.training.state import (
@@ -130,6 +130,7 @@ class Trainer:
         self.step = 0
         self.retries = 0
         self.last_checkpoint = 0  # step of the newest checkpoint on disk (0: none)
+        self.window = LogWindow()  # the steps since the last train record (checkpointed)
         self._initial: dict[str, Tensor] | None = None
         global_batch = settings.batch_size
         if global_batch % dist_ctx.world_size:
@@ -161,6 +162,8 @@ class Trainer:
         self.step = state.step
         self.retries = int(state.meta.get("retries", 0))
         self.last_checkpoint = state.step
+        # The unlogged steps before the checkpoint (absent in states of older versions).
+        self.window = LogWindow.from_meta(state.meta.get("log_window"))
 
     def _try_resume(self) -> int | None:
         """Restore from the stage folder's trainer state when it matches; its step, or None."""
@@ -195,6 +198,7 @@ class Trainer:
                 "retries": self.retries,
                 "total_steps": self.s.total_steps,
                 "saved_at": time.time(),
+                "log_window": self.window.to_meta(),
                 **self.extra_meta,
             }
             save_trainer_state(
@@ -241,6 +245,7 @@ class Trainer:
                 self.model, self.s.weight_decay, self.s.schedule.lr_at(0)
             )
             self.step = 0
+        self.window = LogWindow()  # a retry starts a new log window
         # Draw different batches than the ones that diverged.
         self.generator.manual_seed(self.s.seed * 1_000_003 + self.step * 101 + self.retries)
         self.metrics.truncate(self.step)
@@ -333,9 +338,6 @@ class Trainer:
         wrapped = self._wrapped()
         total = self.s.total_steps
         B = self.s.batch_size
-        window: dict[str, float] = {}
-        window_steps = 0
-        window_time = 0.0  # seconds inside optimiser steps (no validation or checkpoints)
         run_steps = 0
         step_time = 0.0
         last_train: float | None = None
@@ -357,22 +359,19 @@ class Trainer:
             while self.step < total:
                 t0 = time.perf_counter()
                 try:
-                    self._one_step(wrapped, B, window)
+                    logs = self._one_step(wrapped, B)
                 except Trainer._Retry as e:
                     self._retry_from_checkpoint(str(e))
-                    window, window_steps, window_time = {}, 0, 0.0
                     bar.reset(self.step)
                     continue
                 self.step += 1
                 run_steps += 1
                 dt = time.perf_counter() - t0
-                window_time += dt
                 step_time += dt
-                window_steps += 1
-                bar.update(self.step, window.get("loss", 0.0) / max(window_steps, 1))
+                self.window.add(logs, dt)
+                bar.update(self.step, self.window.mean_loss())
                 if self.step % self.s.log_every == 0 or self.step == total:
-                    elapsed = max(window_time, 1e-9)
-                    rec = {k: v / window_steps for k, v in window.items()}
+                    rec = self.window.record(B)
                     last_train = rec.get("loss")
                     last_spread = rec.get("spread", last_spread)
                     self.metrics.append(
@@ -383,12 +382,10 @@ class Trainer:
                             "lr": self.s.schedule.lr_at(self.step - 1),
                             **rec,
                             "c": self.model.curvature,
-                            "samples_per_s": window_steps * B / elapsed,
-                            "ms_per_step": 1000 * elapsed / window_steps,
                             "time": time.time(),
                         }
                     )
-                    window, window_steps, window_time = {}, 0, 0.0
+                    self.window = LogWindow()
                 if self.step % self.steps_per_epoch == 0 or self.step == total:
                     last_val = self.validate()
                     self.metrics.append(
@@ -408,7 +405,6 @@ class Trainer:
                         self._checkpoint()
                     except Trainer._Retry as e:
                         self._retry_from_checkpoint(str(e))
-                        window, window_steps, window_time = {}, 0, 0.0
                         bar.reset(self.step)
                 if self.step == kill_at:
                     os.kill(os.getpid(), signal.SIGKILL)
@@ -442,8 +438,9 @@ class Trainer:
             world_size=self.dist.world_size,
         )
 
-    def _one_step(self, wrapped: nn.Module, B: int, window: dict[str, float]) -> None:
-        """One optimiser step (self.step -> self.step + 1 once the caller increments it)."""
+    def _one_step(self, wrapped: nn.Module, B: int) -> dict[str, float]:
+        """One optimiser step (self.step -> self.step + 1 once the caller increments it); its
+        float logs (the objective's, ``loss`` averaged over ranks, ``grad_norm``)."""
         lr = self.s.schedule.lr_at(self.step)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -474,5 +471,4 @@ class Trainer:
         logs = {k: float(v) for k, v in logs.items() if k not in ("c",)}
         logs["loss"] = lv
         logs["grad_norm"] = gv
-        for k, v in logs.items():
-            window[k] = window.get(k, 0.0) + v
+        return logs

@@ -677,6 +677,8 @@ def test_resumed_metrics_rows_equal_an_uninterrupted_run(tmp_path, base_run):
     runner = CliRunner()  # resume and the uninterrupted reference in this process
     res = runner.invoke(app, ["sft", "--run", str(tmp_path / "killed"), *args])
     assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "killed/sft/summary.json").read_text())
+    assert summary["training"]["resumed_from"] == 10  # resumed, not retrained
     res = runner.invoke(app, ["sft", "--run", str(tmp_path / "clean"), *args])
     assert res.exit_code == 0, res.output
     clean = metrics(tmp_path / "clean/sft/metrics.jsonl")

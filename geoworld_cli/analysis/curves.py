@@ -1,6 +1,6 @@
 """Training curves from ``metrics.jsonl``: one PNG per stage, overlays across runs, TensorBoard.
 
-``metrics.jsonl`` (``training/trainer.py``) holds train records (``split: "train"``: step, lr,
+``metrics.jsonl`` (``training/metrics_log.py``) holds train records (``split: "train"``: step, lr,
 the loss terms, c, grad_norm, spread, timings) and validation records (``split: "val"``: step,
 loss, c, and any other validation terms). :func:`plot_curves` draws, against the step:
 

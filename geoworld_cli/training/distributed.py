@@ -38,10 +38,12 @@ class DistContext:
 
     @property
     def enabled(self) -> bool:
+        """True in a torchrun job of more than one process."""
         return self.world_size > 1
 
     @property
     def is_main(self) -> bool:
+        """True on rank 0, the one process that writes files."""
         return self.rank == 0
 
     def all_reduce_sum(self, t: Tensor) -> Tensor:
@@ -78,6 +80,7 @@ class DistContext:
         return [o.cpu() for o in out]
 
     def barrier(self) -> None:
+        """Wait until every rank gets here (no-op on one process)."""
         if self.enabled:
             import torch.distributed as dist
 
@@ -87,6 +90,7 @@ class DistContext:
                 dist.barrier()
 
     def close(self) -> None:
+        """Leave the process group when :func:`init_distributed` created it."""
         if self.owns_group:
             import torch.distributed as dist
 

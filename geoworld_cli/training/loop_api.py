@@ -1,5 +1,6 @@
-"""The training loop's interface: what a stage gives it (an :class:`Objective`) and what it
-returns (a :class:`TrainResult`). ``sft.py`` and ``grl.py`` implement the protocol."""
+"""The training loop's interface: what a stage gives it (an :class:`Objective`), what it
+returns (a :class:`TrainResult`) and what it raises when training diverges
+(:class:`NonFiniteError`). ``sft.py`` and ``grl.py`` implement the protocol."""
 
 from __future__ import annotations
 
@@ -9,6 +10,14 @@ from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
+
+from geoworld_cli.errors import GeoWorldError
+
+
+class NonFiniteError(GeoWorldError):
+    """The loss, the gradients or the weights became NaN/inf (names the step; exit 1)."""
+
+    exit_code = 1
 
 
 class Objective(Protocol):

@@ -9,6 +9,7 @@ class ProgressBar:
     """A rich progress bar on stderr with the live loss (a no-op when disabled)."""
 
     def __init__(self, label: str, total: int, done: int, enabled: bool):
+        """``total`` steps, ``done`` of them already (a resumed run starts part-way)."""
         self.enabled = enabled
         self.total = total
         self.val: float | None = None

@@ -64,7 +64,12 @@ def _unflatten_optimizer(tensors: dict[str, Tensor], meta: dict[str, Any]) -> di
 
 @dataclass
 class TrainerState:
-    """A loaded ``trainer_state.safetensors``."""
+    """A loaded ``trainer_state.safetensors``.
+
+    ``step``: optimiser steps completed; ``resume_key``: the hash it was written under
+    (``training/stage.py``); ``meta``: the JSON metadata (``optimizer``, ``world_size``,
+    ``retries``, ``log_window``, ...); ``tensors``: every tensor by its flat name.
+    """
 
     step: int
     resume_key: str
@@ -72,10 +77,12 @@ class TrainerState:
     tensors: dict[str, Tensor]
 
     def model_state(self) -> dict[str, Tensor]:
+        """The model's state dict (the ``model.`` tensors, prefix removed)."""
         n = len("model.")
         return {k[n:]: v for k, v in self.tensors.items() if k.startswith("model.")}
 
     def optimizer_state(self) -> dict[str, Any]:
+        """The optimiser's state dict, ready for ``optimizer.load_state_dict``."""
         return _unflatten_optimizer(self.tensors, self.meta["optimizer"])
 
 

@@ -1,27 +1,21 @@
 """The training loop shared by ``sft`` and ``grl``: optimiser, schedule, checkpoints, resume.
 
-One :class:`Trainer` runs an :class:`Objective` (what a batch is, how its loss is computed) on a
-:class:`~geoworld_cli.models.world_model.WorldModel`:
+One :class:`Trainer` runs an :class:`Objective` (``loop_api.py``) on a WorldModel: AdamW
+(``fused=True`` where supported: on CPU the foreach AdamW was several times slower for small
+models) over ``model.param_groups(weight_decay)``, the learning rate from a :class:`WSDSchedule`
+before every step, gradient-norm clipping, then ``model.clamp_()`` and ``model.update_target()``.
 
-* AdamW (``fused=True`` when the device supports it: on CPU the default foreach AdamW was
-  several times slower for small models) over ``model.param_groups(weight_decay)`` (no decay on
-  biases, norms, ``log_c``, ``log α``), the learning rate set from a :class:`WSDSchedule` before
-  every step, gradient-norm clipping, then ``model.clamp_()`` and ``model.update_target()``.
 * Non-finite loss or gradients stop the run with :class:`NonFiniteError` naming the step (after
   ``nonfinite_retries`` restarts from the last checkpoint, each drawing different batches);
   weights are checked before every write, so no checkpoint ever holds a NaN.
-* ``metrics.jsonl`` (``training/metrics_log.py``): a train record every ``log_every`` steps,
-  a validation record per epoch and at the end.
-* Checkpoints every ``checkpoint_every`` steps and at the end: ``model.safetensors`` (through
-  ``save_world_model``, config in its metadata), then ``trainer_state.safetensors``
-  (``training/state.py``), both atomic.
-* Resume: when ``trainer_state.safetensors`` exists and its resume key (config + input
-  fingerprints, ``training/stage.py``) matches, training continues from its step;
-  ``metrics.jsonl`` is truncated to that step and the unlogged part of the log window is
-  restored. Sampling is a pure function of the checkpointed generator state, so on CPU with a
-  fixed seed a resumed run ends with exactly the weights and the metrics rows of an
-  uninterrupted one.
-* Data parallel (``training/distributed.py``): with ``WORLD_SIZE > 1`` the model is wrapped in
+* A train record every ``log_every`` steps, a validation record per epoch and at the end
+  (``metrics_log.py``); a checkpoint every ``checkpoint_every`` steps and at the end:
+  ``model.safetensors`` (``save_world_model``), then ``trainer_state.safetensors`` (``state.py``).
+* Resume: when the trainer state's resume key (``stage.py``) matches, training continues from
+  its step, ``metrics.jsonl`` truncated to it and the unlogged log window restored. Sampling is
+  a pure function of the checkpointed generator state, so on CPU with a fixed seed a resumed
+  run ends with exactly the weights and metrics rows of an uninterrupted one.
+* Data parallel (``distributed.py``): with ``WORLD_SIZE > 1`` the model is wrapped in
   ``DistributedDataParallel``; only rank 0 writes files.
 """
 
@@ -40,7 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from geoworld_cli.errors import ConfigError, GeoWorldError
+from geoworld_cli.errors import ConfigError
 from geoworld_cli.run.artifacts import (
     METRICS_FILE,
     MODEL_FILE,
@@ -48,8 +42,9 @@ from geoworld_cli.run.artifacts import (
     TRAINER_STATE_FILE,
 )
 from geoworld_cli.training.distributed import DistContext
-from geoworld_cli.training.loop_api import Objective, TrainResult
+from geoworld_cli.training.loop_api import NonFiniteError, Objective, TrainResult
 from geoworld_cli.training.metrics_log import LogWindow, MetricsLog
+from geoworld_cli.training.monitors import pred_grad_share, validation_loss
 from geoworld_cli.training.progress import ProgressBar
 from geoworld_cli.training.settings import TrainerSettings
 from geoworld_cli.training.state import (
@@ -63,12 +58,6 @@ from geoworld_cli.training.state import (
 
 #: Test hook: SIGKILL this process right after it completes (and checkpoints) this step.
 KILL_ENV = "GEOWORLD_TRAIN_KILL_AT_STEP"
-
-
-class NonFiniteError(GeoWorldError):
-    """The loss, the gradients or the weights became NaN/inf (names the step; exit 1)."""
-
-    exit_code = 1
 
 
 def make_optimizer(model: nn.Module, weight_decay: float, lr: float) -> torch.optim.AdamW:
@@ -266,48 +255,15 @@ class Trainer:
 
     def validate(self) -> float | None:
         """Mean validation loss over all validation items (all ranks), None without any."""
-        model = self.model
-        was_training = model.training
-        model.eval()
-        total = torch.zeros(2, dtype=torch.float64)
-        with torch.no_grad(), self._autocast():
-            for batch, weight in self.objective.validation(
-                self.s.batch_size, self.dist.rank, self.dist.world_size, self.device
-            ):
-                try:
-                    loss, _ = self.objective.loss(model, batch)
-                except FloatingPointError as e:
-                    raise NonFiniteError(
-                        f"non-finite validation loss at step {self.step} ({e}); check the "
-                        "extract's features for NaN/inf"
-                    ) from None
-                total[0] += float(loss) * weight
-                total[1] += weight
-        model.train(was_training)
-        total = self.dist.all_reduce_sum(total)
-        if total[1] == 0:
-            return None
-        return float(total[0] / total[1])
-
-    #: Items in the fixed batch on which ``pred_grad_share`` is measured.
-    SHARE_BATCH = 32
+        return validation_loss(
+            self.model, self.objective, self.s.batch_size, self.dist, self._autocast, self.step
+        )
 
     def grad_share(self) -> float | None:
-        """``pred_grad_share``: the share of the gradient norm from the prediction terms
-        (``losses.prediction_grad_share``) on a fixed batch (drawn with its own generator, so
-        the training stream and resume are untouched); None when the objective cannot split
-        its loss."""
-        from geoworld_cli.training.losses import prediction_grad_share
-
-        terms_fn = getattr(self.objective, "terms", None)
-        if terms_fn is None:
-            return None
-        gen = torch.Generator().manual_seed(self.s.seed + 7919)
-        n = min(self.s.batch_size, self.SHARE_BATCH) * self.dist.world_size
-        batch = self.objective.sample(gen, n, self.dist.rank, self.dist.world_size, self.device)
-        with self._autocast():
-            terms = terms_fn(self.model, batch)
-        return prediction_grad_share(terms, self.params)
+        """``pred_grad_share`` on the fixed batch of :func:`monitors.pred_grad_share`."""
+        return pred_grad_share(
+            self.model, self.objective, self.s, self.dist, self._autocast, self.params
+        )
 
     def _wrapped(self) -> nn.Module:
         if not self.dist.enabled:

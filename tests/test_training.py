@@ -674,9 +674,15 @@ def test_resumed_metrics_rows_equal_an_uninterrupted_run(tmp_path, base_run):
     shutil.copytree(tmp_path / "killed", tmp_path / "old", symlinks=True)
     drop_log_window(tmp_path / "old" / "sft" / TRAINER_STATE_FILE)
 
+    # temp files of writers killed mid-write (run/atomic.py names) are removed by the rerun
+    names = (TRAINER_STATE_FILE, "curves.png")
+    stale = [tmp_path / "killed/sft" / f".{n}.x1kjan.tmp" for n in names]
+    for p in stale:
+        p.write_bytes(b"half a file")
     runner = CliRunner()  # resume and the uninterrupted reference in this process
     res = runner.invoke(app, ["sft", "--run", str(tmp_path / "killed"), *args])
     assert res.exit_code == 0, res.output
+    assert not [p for p in stale if p.exists()]
     summary = json.loads((tmp_path / "killed/sft/summary.json").read_text())
     assert summary["training"]["resumed_from"] == 10  # resumed, not retrained
     res = runner.invoke(app, ["sft", "--run", str(tmp_path / "clean"), *args])

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from geoworld_cli.errors import ConfigError
 from geoworld_cli.run.artifacts import (
+    CURVES_FILE,
     METRICS_FILE,
     MODEL_FILE,
     SUMMARY_FILE,
@@ -172,6 +173,14 @@ class Trainer:
             for name in (MODEL_FILE, TRAINER_STATE_FILE, METRICS_FILE, SUMMARY_FILE):
                 (self.out / name).unlink(missing_ok=True)
 
+    def _remove_stale_temp_files(self) -> None:
+        """Temp files a killed writer left beside this stage's artifacts (``run/atomic.py``
+        names them ``.<name>.<random>.tmp``); the stage lock keeps out any live writer."""
+        if self.dist.is_main:
+            for name in (MODEL_FILE, TRAINER_STATE_FILE, METRICS_FILE, SUMMARY_FILE, CURVES_FILE):
+                for tmp in self.out.glob(f".{name}.*.tmp"):
+                    tmp.unlink(missing_ok=True)
+
     def _checkpoint(self) -> None:
         """Write model + trainer state for ``self.step`` (rank 0), refusing non-finite weights."""
         rng = rng_tensors(self.dist, self.generator)  # collective: every rank takes part
@@ -284,6 +293,7 @@ class Trainer:
     def fit(self) -> TrainResult:
         started = time.time()
         resumed = self._try_resume()
+        self._remove_stale_temp_files()
         self.dist.barrier()  # every rank has read the old state before rank 0 replaces it
         if resumed is None:
             self._clear_outputs()

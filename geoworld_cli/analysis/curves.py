@@ -1,6 +1,6 @@
 """Training curves from ``metrics.jsonl``: one PNG per stage, overlays across runs, TensorBoard.
 
-``metrics.jsonl`` (``training/trainer.py``) holds train records (``split: "train"``: step, lr,
+``metrics.jsonl`` (``training/metrics_log.py``) holds train records (``split: "train"``: step, lr,
 the loss terms, c, grad_norm, spread, timings) and validation records (``split: "val"``: step,
 loss, c, and any other validation terms). :func:`plot_curves` draws, against the step:
 
@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli.errors import DataError
+from geoworld_cli.run.artifacts import CURVES_FILE, METRICS_FILE
 
-METRICS_FILE = "metrics.jsonl"
-CURVES_FILE = "curves.png"
 TENSORBOARD_DIR = "tensorboard"
 #: Set to 1 (``geoworld sft/grl --tensorboard``) to write TensorBoard events at the stage end.
 TENSORBOARD_ENV = "GEOWORLD_TENSORBOARD"

@@ -32,6 +32,7 @@ from geoworld_cli.analysis.trends import (
 )
 from geoworld_cli.errors import RunError
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
+from geoworld_cli.run.artifacts import METRICS_FILE, RESULTS_FILE
 
 STAGE_KEY = "landscape"
 OUT_DIR = "landscape"
@@ -58,7 +59,7 @@ class ModelRun:
 
 def model_runs(runs: list[RunDir], which: str) -> tuple[list[ModelRun], list[str]]:
     """The runs that have a checkpoint (``which``: auto/sft/grl), and notes on those without."""
-    from geoworld_cli.evaluation.report import checkpoint_path
+    from geoworld_cli.run.artifacts import checkpoint_path
 
     found, notes = [], []
     for run in runs:
@@ -112,10 +113,10 @@ def stage_inputs(runs: list[RunDir], models: list[ModelRun]) -> dict[str, Path]:
     for run in runs:
         for stage, path in metrics_paths(run).items():
             if path is not None:
-                inputs[f"{run.root}:{stage}/metrics.jsonl"] = path
+                inputs[f"{run.root}:{stage}/{METRICS_FILE}"] = path
         for ps in find_plan_sets(run):
             inputs[f"{run.root}:{ps.key}"] = ps.folder
-    inputs[f"{runs[0].root}:eval/results.json"] = runs[0].path("eval", "results.json")
+    inputs[f"{runs[0].root}:eval/{RESULTS_FILE}"] = runs[0].path("eval", RESULTS_FILE)
     return inputs
 
 

@@ -26,6 +26,7 @@ from torch import Tensor
 from geoworld_cli.analysis.curves import metrics_lines
 from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.run import RunDir, atomic_write_json
+from geoworld_cli.run.artifacts import METRICS_FILE, RESULTS_FILE
 
 if TYPE_CHECKING:
     from geoworld_cli.analysis.landscape import ModelRun
@@ -108,7 +109,7 @@ def sr_by_horizon(runs: list[RunDir]) -> tuple[list[dict[str, Any]], str]:
     """
     from geoworld_cli.evaluation.report import build_report
 
-    results = runs[0].path("eval", "results.json")
+    results = runs[0].path("eval", RESULTS_FILE)
     report = None
     if results.is_file() and runs[0].stage_state("evaluate")[0] == "up to date":
         saved = json.loads(results.read_text())
@@ -134,7 +135,7 @@ def metrics_paths(run: RunDir) -> dict[str, Path | None]:
     out: dict[str, Path | None] = {}
     for stage in ("sft", "grl"):
         try:
-            path = run.find(stage).path(stage, "metrics.jsonl")
+            path = run.find(stage).path(stage, METRICS_FILE)
         except RunError:
             path = None
         out[stage] = path if path is not None and path.is_file() else None

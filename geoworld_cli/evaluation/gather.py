@@ -27,7 +27,7 @@ import numpy as np
 
 from geoworld_cli.errors import DataError, RunError
 from geoworld_cli.evaluation.identity import read_identity
-from geoworld_cli.run.artifacts import MODEL_FILE
+from geoworld_cli.run.artifacts import PLANS_FILE, SUMMARY_FILE
 from geoworld_cli.run.rundir import RunDir
 
 PLAN_COLUMNS = ("episode_id", "task_id", "horizon", "pred", "gt", "energy_pred", "energy_gt")
@@ -104,7 +104,7 @@ class PlanSet:
 
     @property
     def plans_path(self) -> Path:
-        return self.folder / "plans.parquet"
+        return self.folder / PLANS_FILE
 
     @property
     def uses_model(self) -> bool:
@@ -170,8 +170,8 @@ def find_plan_sets(run: RunDir, split: str = "test") -> list[PlanSet]:
         if not key.startswith("plan.") or rec.get("status") != "done":
             continue
         folder = run.path(rec.get("out_dir") or f"plans/{key[len('plan.') :]}")
-        plans = folder / "plans.parquet"
-        if not plans.is_file() and not (folder / "summary.json").is_file():
+        plans = folder / PLANS_FILE
+        if not plans.is_file() and not (folder / SUMMARY_FILE).is_file():
             raise _missing_plans(run, key, plans)  # the whole folder is gone
         ident = read_identity(run, key, folder)
         if ident["split"] != split:
@@ -187,17 +187,6 @@ def _missing_plans(run: RunDir, key: str, plans: Path) -> RunError:
         f"{run.manifest_path}: stage '{key}' is recorded as done but {plans} is missing; "
         f"rerun `geoworld plan --run {run.root} --force`"
     )
-
-
-def checkpoint_path(run: RunDir, stage: str) -> Path | None:
-    """``RUN/<stage>/model.safetensors`` of the run where ``stage`` completed (this run or its
-    --from source), or None when the stage has not completed or left no model file."""
-    try:
-        owner = run.find(stage)
-    except RunError:
-        return None
-    path = owner.path(stage, MODEL_FILE)
-    return path if path.is_file() else None
 
 
 def row_label(

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli.errors import DataError, RunError
-from geoworld_cli.run.artifacts import MODEL_FILE
+from geoworld_cli.run.artifacts import MODEL_FILE, SUMMARY_FILE
 from geoworld_cli.run.rundir import RunDir
 
 #: Objective of runs whose training recorded none (they predate the presets).
@@ -96,11 +96,11 @@ def model_run_identity(run: RunDir, checkpoint: str) -> dict[str, Any]:
             f"{path}: the {checkpoint} checkpoint is missing; rerun `geoworld {checkpoint} --force`"
         )
     header = read_model_config(path)  # reads the header only
-    sources = [_json(path.parent / "summary.json"), config]
+    sources = [_json(path.parent / SUMMARY_FILE), config]
     if checkpoint != "sft":  # grl inherits the objective of the sft checkpoint it refines
         sft_owner, sft_config = _stage_record(run, "sft")
         if sft_owner is not None:
-            sources += [_json(sft_owner.path("sft", "summary.json")), sft_config]
+            sources += [_json(sft_owner.path("sft", SUMMARY_FILE)), sft_config]
     objective = next((s["objective"] for s in sources if s.get("objective")), DEFAULT_OBJECTIVE)
     seed = next((s["seed"] for s in sources[:2] if s.get("seed") is not None), None)
     return {
@@ -143,7 +143,7 @@ def read_identity(run: RunDir, key: str, folder: Path) -> dict[str, Any]:
     RunError (one line: rerun `geoworld plan`) when the summary predates identities or lacks a
     field ``evaluate`` reads; DataError when it is not a JSON object or a field has a wrong type.
     """
-    summary_path = folder / "summary.json"
+    summary_path = folder / SUMMARY_FILE
     rerun = (
         f"rerun `geoworld plan --run {run.root}` with that stage's options; "
         "its stage is stale by code version and replans"

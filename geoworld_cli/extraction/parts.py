@@ -29,6 +29,7 @@ from typing import Any
 from geoworld_cli.data import features as fs
 from geoworld_cli.extraction.config import ExtractConfig
 from geoworld_cli.extraction.work import Work
+from geoworld_cli.run.artifacts import DATASET_TABLE_FILE, FAILURES_TABLE_FILE, VIDEOS_TABLE_FILE
 from geoworld_cli.run.fingerprint import to_jsonable
 
 #: Failed videos listed in the stage result (and the manifest); all are in failures.parquet.
@@ -136,10 +137,10 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
 def write_tables(out: Path, w: Work, records, metas) -> int:
     from geoworld_cli.data.table import save_dataset_table
 
-    written = fs.write_video_table(out / "videos.parquet", records)
-    written += fs.write_failures_table(out / "failures.parquet", records)
-    save_dataset_table(w.dataset, out / "dataset.parquet")
-    written += (out / "dataset.parquet").stat().st_size
+    written = fs.write_video_table(out / VIDEOS_TABLE_FILE, records)
+    written += fs.write_failures_table(out / FAILURES_TABLE_FILE, records)
+    save_dataset_table(w.dataset, out / DATASET_TABLE_FILE)
+    written += (out / DATASET_TABLE_FILE).stat().st_size
     enc = encoder_of(metas)
     cfg = w.cfg
     fs.write_info(

@@ -46,6 +46,7 @@ from geoworld_cli.extraction.parts import (
 )
 from geoworld_cli.extraction.work import Work, inputs_of, plan_work
 from geoworld_cli.run import RunDir, execute_stage
+from geoworld_cli.run.artifacts import INFO_FILE
 from geoworld_cli.run.fingerprint import to_jsonable
 
 STAGE = "extract"
@@ -227,7 +228,7 @@ def _full_body(
     """Compute the missing parts (all of them when ``fresh``: --force), then merge."""
     out: Path = ctx.out
     # no reader may see a half-updated store: info.json (the completion mark) goes first
-    (out / fs.INFO_FILE).unlink(missing_ok=True)
+    (out / INFO_FILE).unlink(missing_ok=True)
     feat_dir = out / fs.FEATURES_DIR
     feat_dir.mkdir(parents=True, exist_ok=True)
     if fresh:

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from geoworld_cli.errors import ConfigError
+from geoworld_cli.run.artifacts import SUMMARY_FILE
 
 
 def task_vocabulary(ds) -> dict[str, list[int]]:
@@ -38,7 +39,7 @@ def validation_dataset(ds, cfg, checkpoint: Path | None):
     view, val_ids = validation_view(ds, cfg.val_fraction, cfg.val_seed)
     if checkpoint is not None:
         try:
-            recorded = json.loads((checkpoint.parent / "summary.json").read_text())
+            recorded = json.loads((checkpoint.parent / SUMMARY_FILE).read_text())
         except (OSError, ValueError):
             recorded = {}
         trained = recorded.get("val_video_ids") if isinstance(recorded, dict) else None

@@ -18,19 +18,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from geoworld_cli.errors import ConfigError, RunError
-from geoworld_cli.run import RunDir
-from geoworld_cli.run.artifacts import MODEL_FILE
-
-
-def checkpoint_path(run: RunDir, checkpoint: str) -> Path:
-    """``<checkpoint>/model.safetensors`` of the run where that stage completed."""
-    path = run.find(checkpoint).path(checkpoint, MODEL_FILE)
-    if not path.is_file():
-        raise RunError(
-            f"{path}: the {checkpoint} checkpoint is missing; rerun `geoworld {checkpoint} --force`"
-        )
-    return path
+from geoworld_cli.errors import ConfigError
 
 
 def load_model(path: Path, device: torch.device):

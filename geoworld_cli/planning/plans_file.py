@@ -21,8 +21,6 @@ from torch import Tensor
 
 from geoworld_cli.run import atomic_path
 
-PLANS_FILE = "plans.parquet"
-
 
 def write_plans(
     path: Path,

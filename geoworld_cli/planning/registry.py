@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.run.artifacts import DATASET_TABLE_FILE
 
 
 @dataclass
@@ -162,7 +163,7 @@ def oracle_inputs(extract_dir: Path) -> dict[str, Path]:
     from geoworld_cli.data.table import load_dataset_table
     from geoworld_cli.world.world import STATES_FILE, WORLD_FILE
 
-    folder = world_folder(load_dataset_table(extract_dir / "dataset.parquet"))
+    folder = world_folder(load_dataset_table(extract_dir / DATASET_TABLE_FILE))
     return {"world": folder / WORLD_FILE, "states": folder / STATES_FILE}
 
 

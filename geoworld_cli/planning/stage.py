@@ -43,11 +43,12 @@ from geoworld_cli.device import resolve_device
 from geoworld_cli.errors import DataError
 from geoworld_cli.planning.config import PERFORMANCE_FIELDS, PlanConfig
 from geoworld_cli.planning.episodes import episodes_for, task_vocabulary, validation_dataset
-from geoworld_cli.planning.models import ModelStates, check_model, checkpoint_path, load_model
-from geoworld_cli.planning.plans_file import PLANS_FILE, read_plans, write_plans
+from geoworld_cli.planning.models import ModelStates, check_model, load_model
+from geoworld_cli.planning.plans_file import read_plans, write_plans
 from geoworld_cli.planning.registry import PlannerContext, PlannerSpec, planner_spec
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
+from geoworld_cli.run.artifacts import PLANS_FILE, SUMMARY_FILE, checkpoint_path
 
 
 @dataclass
@@ -88,7 +89,7 @@ def run_plan(
     extract_dir = run.find("extract").path("extract")
     inputs: dict[str, Path] = {"extract": extract_dir}
     if spec.uses_model:
-        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint)
+        inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint, required=True)
     if spec.inputs is not None:
         inputs.update(spec.inputs(extract_dir))
     sets = []
@@ -228,7 +229,7 @@ def _plan_horizon(
     if hasattr(planner, "evaluated"):
         summary["model_steps"] = int(planner.evaluated)
     summary.update(finished)
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / SUMMARY_FILE, summary)
     return summary
 
 

@@ -115,7 +115,9 @@ def snapshot(run: Path, stage: str) -> dict[str, str]:
     out = {}
     for folder in stage_dirs(run, stage):
         for p in sorted(folder.rglob("*")):
-            if p.is_file() and not p.name.startswith(".") and p.suffix != ".png":
+            # PNGs embed render details; <stage>.log is the console transcript of every attempt
+            # (a header with the time per run), so neither can equal an uninterrupted run's
+            if p.is_file() and not p.name.startswith(".") and p.suffix not in (".png", ".log"):
                 out[p.relative_to(run).as_posix()] = digest(p, run)
     return out
 

@@ -4,7 +4,8 @@
 # extract, train both geometries, plan and evaluate under the PDPP convention.
 #
 #   pipelines/crosstask_standin.sh CROSSTASK_DIR [ROOT] [MAX_VIDEOS]
-#   e.g. pipelines/crosstask_standin.sh ../shared/data/crosstask runs/ct-standin 360
+#   e.g. pipelines/crosstask_standin.sh path/to/crosstask runs/ct-standin 360
+#   (CROSSTASK_DIR: the release's annotation folder, with tasks_primary.txt and annotations/)
 set -euo pipefail
 SRC=${1:?usage: crosstask_standin.sh CROSSTASK_DIR [ROOT] [MAX_VIDEOS]}
 ROOT=${2:-runs/crosstask-standin}

@@ -184,18 +184,22 @@ def test_model_run_identity_reads_the_checkpoint_stage(tmp_path, base):  # noqa:
 def test_evaluate_groups_by_identity_not_by_stage_names(tmp_path, base):  # noqa: F811
     base_root, _, _, _ = base
     run = new_run(tmp_path, base_root)
-    # Tags that look like the name's suffixes: "cem-sft-T2-val" is a *test* plan (the name a
-    # val plan would get), "random-none-T2-task" is not task-restricted.
-    cem = PlanConfig(method="cem", horizons=[2], samples=16, elites=4, iterations=2, tag="val")
+    # Tags that look like the name's suffixes: "cem-sft-T2-prior" has no prior (the word a
+    # prior plan's label carries), "random-none-T2-task" is not task-restricted. A tag that is a
+    # split name would take another stage's name, so it is refused.
+    with pytest.raises(ConfigError, match="not a split name"):
+        PlanConfig(method="cem", horizons=[2], tag="val").validate()
+    cem = PlanConfig(method="cem", horizons=[2], samples=16, elites=4, iterations=2, tag="prior")
     rnd = PlanConfig(method="random", horizons=[2], tag="task")
     (cem_set,) = run_plan(run, cem).sets
     run_plan(run, rnd)
-    assert cem_set.key == "plan.cem-sft-T2-val"
+    assert cem_set.key == "plan.cem-sft-T2-prior"
     report = build_report([run], split="test")
     rows = {r["label"]: r for r in report["rows"]}
     assert set(rows) == {"Random", "GeoWorld SFT"}
     assert rows["Random"]["restrict_to_task"] is False
-    assert rows["GeoWorld SFT"]["horizons"]["2"]["plan_key"] == "plan.cem-sft-T2-val"
+    assert rows["GeoWorld SFT"]["horizons"]["2"]["plan_key"] == "plan.cem-sft-T2-prior"
+    assert not rows["GeoWorld SFT"]["prior"]
     with pytest.raises(RunError, match="no completed plan stage of split 'val'"):
         build_report([run], split="val")
 

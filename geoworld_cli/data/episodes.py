@@ -10,7 +10,7 @@ its per-second features); the feature store keys observations by (video, segment
 see ``Episode.observation_keys``. Videos without a split label are never used; ``split``
 restricts to one label.
 
-Conventions (see ``../shared/notes/benchmarks.md`` §2; ``lengths`` maps video id -> length in
+Conventions (see ``docs/REFERENCES.md`` §4; ``lengths`` maps video id -> length in
 seconds, e.g. from the decoded video, and ``L = floor(length)`` is the number of whole seconds,
 i.e. of 1-per-second feature vectors; pass feature counts directly when known):
 

@@ -1,6 +1,6 @@
 """Procedure-planning metrics: success rate, mean accuracy and mean IoU, in percent.
 
-The default conventions are the intended ones (``shared/notes/benchmarks.md`` §3.5):
+The default conventions are the intended ones (``docs/REFERENCES.md`` §4):
 
 - **SR**: an episode counts only if all T predicted steps equal the ground truth.
 - **mAcc** (``macc="micro"``): correct steps / all steps (PDPP, KEPP, MTID, SCHEMA, ...).

@@ -1,4 +1,4 @@
-"""Gromov δ-hyperbolicity of a finite metric space (``shared/notes/hyperbolic.md`` §4).
+"""Gromov δ-hyperbolicity of a finite metric space (``docs/REFERENCES.md`` §2).
 
 Four-point condition: for every quadruple sort the pair sums S1 >= S2 >= S3; δ is the largest
 (S1 - S2)/2. With the Gromov product at a base point p, G_xy = ½(d(x,p) + d(y,p) - d(x,y)),

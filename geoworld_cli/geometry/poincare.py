@@ -1,6 +1,6 @@
 """The Poincaré ball of curvature -c (c > 0), optionally with learnable c.
 
-Formulas and constants follow ``shared/notes/hyperbolic.md`` §5: the asinh form of the distance
+Formulas and constants follow ``docs/REFERENCES.md`` §1: the asinh form of the distance
 (accurate for close pairs and near the boundary), tangent-space clipping before ``expmap0``,
 projection to maxnorm = (1 - eps)/sqrt(c) with eps = 4e-3 (float32) / 1e-5 (float64), and a
 log-space curvature (held in float64, so float64 maps match a float64 reference to ~1e-15

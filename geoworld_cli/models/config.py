@@ -24,7 +24,7 @@ from geoworld_cli.errors import ConfigError
 PresetName = Literal["tiny", "small", "base", "paper"]
 
 # state_dim, depth, width, heads. "paper" is the V-JEPA 2-AC predictor size (24 × 1024, 16 heads;
-# ~300M parameters with the projection, see shared/notes/vjepa2.md §1.1).
+# ~300M parameters with the projection, facebookresearch/vjepa2: src/models/ac_predictor.py).
 PRESETS: dict[str, dict[str, int]] = {
     "tiny": {"state_dim": 64, "depth": 2, "width": 128, "heads": 4},
     "small": {"state_dim": 128, "depth": 4, "width": 256, "heads": 8},

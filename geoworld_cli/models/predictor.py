@@ -1,6 +1,6 @@
 """Action-conditioned predictor: a pre-norm transformer over per-step tokens [a_t, s_t].
 
-Layout (after V-JEPA 2-AC, shared/notes/vjepa2.md §1.2-1.3, without patch tokens): step t
+Layout (after V-JEPA 2-AC, docs/REFERENCES.md §3, without patch tokens): step t
 contributes two tokens, the action token a_t (``nn.Embedding`` for discrete step labels, a
 ``Linear`` for continuous actions) followed by the state token s_t (``Linear`` of the state's
 tangent coordinates); both get the temporal position of step t (a learned table of

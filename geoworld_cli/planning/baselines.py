@@ -2,7 +2,7 @@
 
 - ``random``: every step uniform over the vocabulary (or the episode's task actions when the
   task restriction is on), from a per-episode generator seeded by the run seed and the episode
-  id; mAcc ≈ 100 / A (DDN's Random baseline, ``shared/notes/benchmarks.md`` §5).
+  id; mAcc ≈ 100 / A (DDN's Random baseline, ``docs/REFERENCES.md`` §4).
 - ``retrieval``: the action sequence of the nearest *training* episode of the same horizon, by
   the concatenated [start, goal] features. Metric ``cosine`` (default): each half is
   L2-normalised and the score is the mean of the two cosine similarities, so start and goal

@@ -5,7 +5,7 @@ at once, and keep the best sequence seen so far (the returned plan never has a h
 than any sequence evaluated).
 
 Categorical CEM (``categorical_cem``), after galilai-group/stable-worldmodel's
-``CategoricalCEMSolver`` (``shared/notes/vjepa2.md`` §4):
+``CategoricalCEMSolver`` (``docs/REFERENCES.md`` §3):
 
 - one categorical distribution per step, p (E, T, A), uniform over the candidate actions at first;
 - each iteration draws N sequences per episode; sample 0 is the current argmax (the discrete

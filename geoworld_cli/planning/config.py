@@ -17,6 +17,9 @@ METHODS = MODEL_METHODS + MODEL_FREE_METHODS
 PERFORMANCE_FIELDS = ("max_batch", "device", "sharing", "episode_block")
 
 
+#: Split labels that appear in stage names (a tag may not be one of them).
+SPLIT_WORDS = ("train", "val", "test")
+
 #: Longest plan accepted (the episode tables and every model are far shorter).
 MAX_HORIZON = 256
 
@@ -167,6 +170,14 @@ class PlanConfig:
             "tag",
             self.tag,
             "letters, digits and '_' (it becomes part of the stage name)",
+        )
+        # the split is a suffix of the stage name too: a test plan tagged 'val' would take the
+        # stage (and folder) of the untagged validation plan
+        check(
+            self.tag not in SPLIT_WORDS,
+            "tag",
+            self.tag,
+            "not a split name (" + ", ".join(SPLIT_WORDS) + "; the split is already in the name)",
         )
         check(
             0 < self.val_fraction < 1,

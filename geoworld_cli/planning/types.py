@@ -8,7 +8,7 @@ A planner only needs two calls of the world model (:class:`RolloutModel`):
   Poincaré ball, mean L1 for the Euclidean baseline).
 
 Planning minimises the *terminal* energy ``energy(rollout(s1, a)[:, -1], goal)``; intermediate
-predictions are not scored (as in V-JEPA 2-AC, ``shared/notes/vjepa2.md`` §1.6).
+predictions are not scored (as in V-JEPA 2-AC, ``docs/REFERENCES.md`` §3).
 
 Every planner exposes ``plan(episodes) -> Plans`` (:class:`Planner`), so the plan stage treats
 CEM and the baselines alike.

@@ -7,7 +7,7 @@ the planning energy). For an episode with observations x_1..x_{L+1} and actions 
 * inputs  s_k = encode(x_k), k = 1..L (online projection, trainable),
 * targets s̄_k = encode_target(x_k), k = 2..L+1 (EMA projection, stop-gradient).
 
-SFT (V-JEPA 2-AC, shared/notes/vjepa2.md §1.5):
+SFT (V-JEPA 2-AC, docs/REFERENCES.md §3):
 
 * L_TF = mean_k d(P(s_1..s_k, a_1..a_k), s̄_{k+1}) — one block-causal pass.
 * L_rollout (auto_steps = 2): z = [ŝ_2, ŝ_3] with ŝ_2 the teacher-forced prediction (not

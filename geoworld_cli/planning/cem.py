@@ -51,6 +51,7 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.config import check
+from geoworld_cli.planning.config import check_cem_budget
 from geoworld_cli.planning.rollout import SequenceMemo, score_sequences
 from geoworld_cli.planning.types import (
     Plans,
@@ -78,17 +79,7 @@ class CategoricalCEMConfig:
     precision: Literal["float32", "bfloat16"] = "float32"
 
     def validate(self) -> None:
-        check(self.samples >= 2, "samples", self.samples, "an integer >= 2")
-        check(
-            1 <= self.elites <= self.samples,
-            "elites",
-            self.elites,
-            f"an integer in [1, samples = {self.samples}]",
-        )
-        check(self.iterations >= 1, "iterations", self.iterations, "an integer >= 1")
-        check(self.smoothing >= 0, "smoothing", self.smoothing, "a number >= 0")
-        check(0 <= self.alpha < 1, "alpha", self.alpha, "a number in [0, 1)")
-        check(self.max_batch >= 1, "max_batch", self.max_batch, "an integer >= 1")
+        check_cem_budget(self)
         check(
             self.sharing in ("tree", "dedup", "none"),
             "sharing",

@@ -150,17 +150,7 @@ class PlanConfig:
             self.horizons,
             "distinct horizons",
         )
-        check(self.samples >= 2, "samples", self.samples, "an integer >= 2")
-        check(
-            1 <= self.elites <= self.samples,
-            "elites",
-            self.elites,
-            f"an integer in [1, samples = {self.samples}]",
-        )
-        check(self.iterations >= 1, "iterations", self.iterations, "an integer >= 1")
-        check(self.smoothing >= 0, "smoothing", self.smoothing, "a number >= 0")
-        check(0 <= self.alpha < 1, "alpha", self.alpha, "a number in [0, 1)")
-        check(self.max_batch >= 1, "max_batch", self.max_batch, "an integer >= 1")
+        check_cem_budget(self)
         check(self.exhaustive_limit >= 1, "exhaustive_limit", self.exhaustive_limit, ">= 1")
         check(self.oracle_max_states >= 1, "oracle_max_states", self.oracle_max_states, ">= 1")
         check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
@@ -272,3 +262,19 @@ class PlanConfig:
         values = {k: getattr(self, k) for k in sorted(keep)}
         values["horizon"] = horizon
         return values
+
+
+def check_cem_budget(cfg: Any) -> None:
+    """Checks of the CEM fields PlanConfig and CategoricalCEMConfig share (samples, elites,
+    iterations, smoothing, alpha, max_batch); ConfigError naming the key."""
+    check(cfg.samples >= 2, "samples", cfg.samples, "an integer >= 2")
+    check(
+        1 <= cfg.elites <= cfg.samples,
+        "elites",
+        cfg.elites,
+        f"an integer in [1, samples = {cfg.samples}]",
+    )
+    check(cfg.iterations >= 1, "iterations", cfg.iterations, "an integer >= 1")
+    check(cfg.smoothing >= 0, "smoothing", cfg.smoothing, "a number >= 0")
+    check(0 <= cfg.alpha < 1, "alpha", cfg.alpha, "a number in [0, 1)")
+    check(cfg.max_batch >= 1, "max_batch", cfg.max_batch, "an integer >= 1")

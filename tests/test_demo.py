@@ -32,8 +32,10 @@ def test_demo_test_preset_end_to_end_and_resume(tmp_path: Path):
     out = json.loads(res.stdout)
     report = json.loads(Path(out["results_json"]).read_text())
     labels = {row["label"] for row in report["rows"]}
-    expected = {"Random", "Retrieval", "Oracle (task)", "GeoWorld SFT", "GeoWorld SFT+GRL"}
-    assert expected | {"Euclidean SFT", "Euclidean SFT+GRL (prior)"} <= labels
+    # the demo trains with the paper objective; the prior rows use the weight chosen on val
+    models = {f"{g} {c} (paper)" for g in ("GeoWorld", "Euclidean") for c in ("SFT", "SFT+GRL")}
+    models |= {"GeoWorld SFT+GRL (paper, prior)", "Euclidean SFT+GRL (paper, prior)"}
+    assert {"Random", "Retrieval", "Oracle (task)"} | models <= labels
     for png in out["plots"].values():
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A rerun skips every sub-stage that is up to date.

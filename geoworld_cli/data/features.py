@@ -438,25 +438,3 @@ def _damaged_part(path: Path) -> Iterator[None]:
             f"{path}: damaged extract file ({type(e).__name__}: {e}); rerun geoworld extract "
             "--force to rebuild it"
         ) from None
-
-
-def video_record(video, path, part: int) -> dict[str, Any]:
-    """A fresh ``videos.parquet`` row for ``video`` (status "ok", nothing decoded yet): the
-    extract and the precomputed-feature import fill in what they learn."""
-    return {
-        "video_id": video.video_id,
-        "task_id": video.task_id,
-        "split": video.split,
-        "path": str(path) if path is not None else None,
-        "status": "ok",
-        "reason": None,
-        "backend": None,
-        "frames": None,
-        "fps": None,
-        "duration": None,
-        "width": None,
-        "height": None,
-        "segments": len(video.segments),
-        "clips": 0,
-        "part": part,
-    }

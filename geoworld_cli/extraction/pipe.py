@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from geoworld_cli.data import features as fs
+from geoworld_cli.data.feature_rows import append_observation, empty_columns, video_record
 from geoworld_cli.data.types import Video
 from geoworld_cli.extraction.config import ExtractConfig
 from geoworld_cli.extraction.work import Work
@@ -146,7 +146,7 @@ def encode_parts(w: Work, todo: list[int], encoder, spec, progress: Progress) ->
 
 def _assemble(w: Work, k: int, records, vectors, encoder) -> tuple[dict[str, list], np.ndarray]:
     """Rows of part ``k`` in canonical order: video order, segment order, pre before post."""
-    cols: dict[str, list] = {c: [] for c in fs.FEATURE_COLUMNS if c != "feature"}
+    cols = empty_columns()
     feats: list[np.ndarray] = []
     status = {r["video_id"]: r for r in records}
     name = encoder.info().name
@@ -156,18 +156,10 @@ def _assemble(w: Work, k: int, records, vectors, encoder) -> tuple[dict[str, lis
             continue
         vecs = vectors.get(v.video_id, {})
         for obs in rec.pop("_obs"):
-            seg = v.segments[obs.segment_index]
-            cols["video_id"].append(v.video_id)
-            cols["task_id"].append(v.task_id)
-            cols["split"].append(v.split)
-            cols["segment_index"].append(obs.segment_index)
-            cols["kind"].append(obs.kind)
-            cols["step"].append(seg.step)
-            cols["action"].append(seg.action)
-            cols["t_start"].append(obs.t_start)
-            cols["t_end"].append(obs.t_end)
-            cols["frame_indices"].append(list(obs.frame_indices))
-            cols["encoder"].append(name)
+            append_observation(
+                cols, v, obs.segment_index, obs.kind, obs.t_start, obs.t_end,
+                obs.frame_indices, name,
+            )  # fmt: skip
             feats.append(vecs[(obs.segment_index, obs.kind)])
     for rec in records:
         rec.pop("_obs", None)
@@ -199,7 +191,7 @@ def _decode_video(v: Video, part: int, cfg: ExtractConfig, spec, pipe: _Pipe, st
     from geoworld_cli.data.observations import AnnotationPastEnd, plan_observations
     from geoworld_cli.data.video import VideoError, open_video
 
-    rec = fs.video_record(v, v.path, part)
+    rec = video_record(v, v.path, part)
     if v.split is None:
         return {**rec, "status": "skipped", "reason": "not in the split (no split label)"}
     if v.path is None:

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from geoworld_cli.data import features as fs
+from geoworld_cli.data.feature_rows import append_observation, empty_columns, video_record
 from geoworld_cli.data.splits import is_coin_layout
 from geoworld_cli.data.types import ProcedureDataset, Video
 from geoworld_cli.errors import DataError
@@ -163,7 +163,7 @@ def _read(source, video: Video) -> VideoFeatures | FeatureFileError | None:
 def _video(v: Video, part: int, got, source, dim: int, window: int, pooling: str, coin: bool):
     """(record, plans, features) of one video; plans/features empty unless it is ok."""
     path = source.path_of(v.video_id)
-    rec = fs.video_record(v, path, part)
+    rec = video_record(v, path, part)
     if v.split is None:
         return {**rec, "status": "skipped", "reason": "not in the split (no split label)"}, [], None
     if isinstance(got, FeatureFileError):
@@ -190,24 +190,16 @@ def _video(v: Video, part: int, got, source, dim: int, window: int, pooling: str
 
 def _assemble(items: list, out_dim: int) -> tuple[dict[str, list], np.ndarray]:
     """Rows of one part in canonical order (video, segment, pre before post)."""
-    cols: dict[str, list] = {c: [] for c in fs.FEATURE_COLUMNS if c != "feature"}
+    cols = empty_columns()
     feats = []
     for v, rec, plans, vecs in items:
         if rec["status"] != "ok":
             continue
         for p in plans:
-            seg = v.segments[p.segment_index]
-            cols["video_id"].append(v.video_id)
-            cols["task_id"].append(v.task_id)
-            cols["split"].append(v.split)
-            cols["segment_index"].append(p.segment_index)
-            cols["kind"].append(p.kind)
-            cols["step"].append(seg.step)
-            cols["action"].append(seg.action)
-            cols["t_start"].append(float(p.seconds[0]))
-            cols["t_end"].append(float(p.seconds[-1] + 1))
-            cols["frame_indices"].append(list(p.seconds))
-            cols["encoder"].append(PRECOMPUTED)
+            append_observation(
+                cols, v, p.segment_index, p.kind, float(p.seconds[0]), float(p.seconds[-1] + 1),
+                p.seconds, PRECOMPUTED,
+            )  # fmt: skip
         feats.append(vecs)
     arr = np.concatenate(feats) if feats else np.zeros((0, out_dim), np.float32)
     return cols, arr

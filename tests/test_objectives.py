@@ -51,7 +51,7 @@ def _init_share(world_run: Path, geometry: str, objective: str, seed: int, **mod
     from geoworld_cli.data.features import FeatureStore
     from geoworld_cli.models.world_model import WorldModel
     from geoworld_cli.training.data import build_training_data, sft_windows
-    from geoworld_cli.training.losses import prediction_grad_share
+    from geoworld_cli.training.monitors import prediction_grad_share
     from geoworld_cli.training.sft import SFTConfig, SFTObjective, build_model_config
 
     cfg = SFTConfig(geometry=geometry, objective=objective, preset="tiny", seed=seed)
@@ -72,7 +72,8 @@ def _init_share(world_run: Path, geometry: str, objective: str, seed: int, **mod
 
 def test_prediction_grad_share_matches_a_manual_split():
     """The share is |∇pred| / (|∇pred| + |∇reg|), checked against autograd on each part."""
-    from geoworld_cli.training.losses import LossTerms, prediction_grad_share
+    from geoworld_cli.training.losses import LossTerms
+    from geoworld_cli.training.monitors import prediction_grad_share
 
     w = torch.tensor([1.0, 2.0], requires_grad=True)
     pred, reg = (w**2).sum(), 3.0 * w[0]  # gradients (2, 4) and (3, 0)

@@ -432,20 +432,3 @@ def _finish(prediction: Tensor, regulariser: Tensor, logs: dict[str, float]) -> 
         loss=float(total.detach()),
     )
     return LossTerms(prediction, regulariser, logs)
-
-
-def prediction_grad_share(terms: LossTerms, params: list[Tensor]) -> float:
-    """‖∇ prediction‖ / (‖∇ prediction‖ + ‖∇ regulariser‖) over ``params``: the share of the
-    gradient that the prediction terms (TF + rollout in SFT, discounted distances + triangle in
-    GRL) carry. 1 without regulariser terms. The graph is kept (``retain_graph``)."""
-    params = [p for p in params if p.requires_grad]
-
-    def norm(loss: Tensor) -> float:
-        if not loss.requires_grad:
-            return 0.0
-        grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
-        sq = sum(float(g.double().pow(2).sum()) for g in grads if g is not None)
-        return sq**0.5
-
-    p, r = norm(terms.prediction), norm(terms.regulariser)
-    return p / (p + r) if p + r > 0 else 1.0

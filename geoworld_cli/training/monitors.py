@@ -8,7 +8,7 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from geoworld_cli.training.distributed import DistContext
 from geoworld_cli.training.loop_api import NonFiniteError, Objective
@@ -63,10 +63,9 @@ def pred_grad_share(
     params: list[nn.Parameter],
 ) -> float | None:
     """``pred_grad_share`` in [0, 1]: the share of the gradient norm from the prediction terms
-    (``losses.prediction_grad_share``) on a fixed batch (drawn with its own generator seeded
+    (:func:`prediction_grad_share`) on a fixed batch (drawn with its own generator seeded
     from ``settings.seed``, so the training stream and resume are untouched); None when the
     objective cannot split its loss (no ``terms`` method)."""
-    from geoworld_cli.training.losses import prediction_grad_share
 
     terms_fn = getattr(objective, "terms", None)
     if terms_fn is None:
@@ -77,3 +76,21 @@ def pred_grad_share(
     with autocast():
         terms = terms_fn(model, batch)
     return prediction_grad_share(terms, params)
+
+
+def prediction_grad_share(terms, params: list[Tensor]) -> float:
+    """‖∇ prediction‖ / (‖∇ prediction‖ + ‖∇ regulariser‖) over ``params``: the share of the
+    gradient that the prediction terms (TF + rollout in SFT, discounted distances + triangle in
+    GRL) carry, for ``terms`` a ``losses.LossTerms``. 1 without regulariser terms. The graph is
+    kept (``retain_graph``)."""
+    params = [p for p in params if p.requires_grad]
+
+    def norm(loss: Tensor) -> float:
+        if not loss.requires_grad:
+            return 0.0
+        grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+        sq = sum(float(g.double().pow(2).sum()) for g in grads if g is not None)
+        return sq**0.5
+
+    p, r = norm(terms.prediction), norm(terms.regulariser)
+    return p / (p + r) if p + r > 0 else 1.0

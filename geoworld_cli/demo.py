@@ -19,7 +19,8 @@ by seed are aggregated by ``evaluate`` (mean ± std, paired bootstrap hyperbolic
 Every sub-stage is an ordinary stage with its own manifest record, so a rerun (after a kill,
 or with a changed option) redoes only what is not up to date. Presets fix the budgets: ``test``
 (about 2 minutes on 2 CPU cores), ``demo`` (about 10 minutes) and ``benchmark`` (the full
-numbers: 3 seeds at the larger budget, under an hour).
+numbers of docs/RESULTS.md: T = 3..6, 3 training seeds per geometry, SFT 800 + GRL 500 steps,
+CEM 200 / 25 / 5; its measured time is in docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -57,9 +58,10 @@ class DemoConfig:
 
     preset: Literal["test", "demo", "benchmark"] = setting(
         "demo",
-        "Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about 10 min; the "
-        "default, unless the recipe's [demo] table names one) or 'benchmark' (3 seeds, under "
-        "an hour).",
+        "Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about 10 min, "
+        "T=3 and 4, one seed; the default, unless the recipe's [demo] table names one) or "
+        "'benchmark' (the full numbers of docs/RESULTS.md: T=3..6, 3 seeds, longer training "
+        "and a larger CEM budget).",
     )
     encoder: str | None = setting(
         None,
@@ -97,9 +99,9 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class Budget:
-    """Per-preset budgets. The demo's CEM budget (200 / 25 / 5) is below the paper's 800 / 80 /
-    10 to keep the demo under 10 minutes on 2 cores; ``--samples/--elites/--iterations`` (or
-    ``geoworld plan``) restore it."""
+    """Per-preset budgets. The CEM budgets (demo 128 / 16 / 4, benchmark 200 / 25 / 5) are below
+    the paper's 800 / 80 / 10 to fit their times on 2 cores; ``--samples/--elites/--iterations``
+    (or ``geoworld plan``) restore it."""
 
     synth_preset: str
     encoder: str
@@ -115,6 +117,11 @@ class Budget:
     delta_size: int
     synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
     seeds: int = 1
+    #: Splits on which the SFT checkpoint is planned (pure energy; the tables' SFT rows). No
+    #: choice reads them, so the demo plans them on test only.
+    sft_splits: tuple[str, ...] = ("test",)
+    #: Candidate step-prior weights, chosen on val at the first horizon.
+    prior_grid: tuple[float, ...] = PRIOR_GRID
 
     def with_options(self, cfg: DemoConfig) -> Budget:
         """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
@@ -163,7 +170,10 @@ PRESETS: dict[str, Budget] = {
     # 100 videos per task: the model's test accuracy is data-bound (58 % → 89 % one-step action
     # accuracy after GRL going from 30 to 100 videos per task); a smaller test fraction keeps
     # the number of test episodes (and so the CEM time) about the same.
-    "demo": Budget(
+    # The full numbers (docs/RESULTS.md): T = 3..6, 3 seeds, SFT and SFT+GRL rows. Measured on
+    # 2 idle cores: synth + extract + baselines 2.5 min; per model SFT 800 steps 2.2 min, GRL
+    # 500 steps 1.5 min, one CEM plan set over T = 3..6 3.3 min (test) / 1.8 min (val).
+    "benchmark": Budget(
         synth_preset="demo",
         encoder="pixels",
         horizons=(3, 4, 5, 6),
@@ -177,10 +187,24 @@ PRESETS: dict[str, Budget] = {
         grid=31,
         delta_size=400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
+        seeds=3,
     ),
 }
-#: The full numbers: the demo's budgets with 3 training seeds per geometry.
-PRESETS["benchmark"] = dataclasses.replace(PRESETS["demo"], seeds=3)
+# ``make demo``: the benchmark's world, one seed, T = 3 and 4, half the training steps (SFT SR
+# at T=3 is flat from 400 steps on, docs/RESULTS.md "Scaling"), the SFT+GRL rows only and a
+# smaller CEM budget, sized for about 10 minutes on 2 idle cores.
+PRESETS["demo"] = dataclasses.replace(
+    PRESETS["benchmark"],
+    horizons=(3, 4),
+    sft_steps=400,
+    grl_steps=200,
+    samples=128,
+    elites=16,
+    iterations=4,
+    seeds=1,
+    sft_splits=(),
+    prior_grid=(0.1, 0.3),
+)
 
 
 @dataclass
@@ -334,12 +358,14 @@ def run_demo(
             # Pure energy planning (the paper's method), both checkpoints, on val and test.
             for split in ("val", "test"):
                 for checkpoint in ("sft", "grl"):
+                    if checkpoint == "sft" and split not in budget.sft_splits:
+                        continue
                     values = cem(seed, checkpoint, split, 0.0, horizons)
                     plan(run, f"plan cem {geometry} s{seed} {checkpoint} {split}", values)
         # The step prior's weight: chosen on val with the first seed's GRL models at the first
         # horizon, then every model plans the test episodes with it.
         selection = {"split": "val", "horizon": horizons[0], "seed": seeds[0], "sr": {}}
-        for weight in PRIOR_GRID:
+        for weight in budget.prior_grid:
             srs = []
             for geometry in GEOMETRIES:
                 run = model_runs[(geometry, seeds[0])]
@@ -348,7 +374,7 @@ def run_demo(
                 res = plan(run, f"plan cem {geometry} s{seeds[0]} grl val prior {weight}", values)
                 srs.append(float(res.sets[0].summary["metrics"]["sr"]))
             selection["sr"][str(weight)] = {"mean": sum(srs) / len(srs), "per_geometry": srs}
-        chosen = max(PRIOR_GRID, key=lambda w: (selection["sr"][str(w)]["mean"], -w))
+        chosen = max(budget.prior_grid, key=lambda w: (selection["sr"][str(w)]["mean"], -w))
         selection["chosen"] = chosen
         for (geometry, seed), run in model_runs.items():
             values = cem(seed, "grl", "test", chosen, horizons)

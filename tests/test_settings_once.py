@@ -218,18 +218,20 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
         assert to_jsonable(from_toml) == to_jsonable(from_budget), stage
 
 
-#: Hash of the (stage, config hash) list run_demo builds per case, computed on c65bdf5 (the
-#: 13-argument positional budgets): the demo's budgets, declared once, build the same stages.
+#: Hash of the (stage, config hash) list run_demo builds per case. First pinned on c65bdf5 (the
+#: 13-argument positional budgets, to show the declared-once budgets built the same stages);
+#: re-pinned when the presets were resized to their measured times (demo: T = 3, 4, SFT 400 +
+#: GRL 200, CEM 128/16/4; no preset plans the SFT checkpoint on val any more).
 DEMO_STAGE_HASHES = {
-    "test": "743d973e2199e433",
-    "demo": "6fa9fff893f4ce01",
-    "benchmark": "041f33a4335660d6",
-    "demo-options": "3e74ae6281c6da5b",
+    "test": "4ea8222066e31757",
+    "demo": "4ea27d5fe55d2ae7",
+    "benchmark": "9039c69797cdc3d3",
+    "demo-options": "06876d91e3b47fd4",
 }
 
 
-@pytest.mark.parametrize("case", sorted(DEMO_STAGE_HASHES))
-def test_demo_builds_the_stage_configs_of_before(case, tmp_path, monkeypatch):
+def demo_stages(case: str, tmp_path: Path, monkeypatch) -> list[tuple[str, object]]:
+    """The (stage name, config) list run_demo builds for a preset (every stage faked)."""
     import types
 
     import geoworld_cli.analysis.landscape as landscape
@@ -247,7 +249,7 @@ def test_demo_builds_the_stage_configs_of_before(case, tmp_path, monkeypatch):
     def fake(name):
         def runner(*args, **kw):
             cfg = [a for a in args if hasattr(a, "__dataclass_fields__")][-1]
-            built.append((name, config_hash(cfg)))
+            built.append((name, cfg))
             done = types.SimpleNamespace(skipped=True, summary={"metrics": {"sr": 1.0}})
             return types.SimpleNamespace(
                 sets=[done], skipped=True, rendered=0, markdown="", json_path=None, files={}
@@ -276,4 +278,36 @@ def test_demo_builds_the_stage_configs_of_before(case, tmp_path, monkeypatch):
         else demo.DemoConfig(preset=case)
     )
     demo.run_demo(Path("d"), cfg)
-    assert config_hash(built) == DEMO_STAGE_HASHES[case]
+    return built
+
+
+@pytest.mark.parametrize("case", sorted(DEMO_STAGE_HASHES))
+def test_demo_builds_the_pinned_stage_configs(case, tmp_path, monkeypatch):
+    built = demo_stages(case, tmp_path, monkeypatch)
+    assert config_hash([(name, config_hash(cfg)) for name, cfg in built]) == DEMO_STAGE_HASHES[case]
+
+
+@pytest.mark.parametrize("case", ["test", "demo", "benchmark"])
+def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monkeypatch):
+    """Every plan a preset builds: the prior weights are tried on val at the first horizon
+    only, the SFT checkpoint is planned on test only (it chooses nothing), and every model
+    plans test once pure and once with the chosen weight (the fake planner's SR ties, so the
+    smallest weight wins)."""
+    from geoworld_cli.demo import PRESETS
+
+    budget = PRESETS[case]
+    plans = [cfg for name, cfg in demo_stages(case, tmp_path, monkeypatch) if name == "plan"]
+    cem = [p for p in plans if p.method == "cem"]
+    tried = sorted({p.prior_weight for p in cem if p.split == "val" and p.prior_weight > 0})
+    assert tried == sorted(budget.prior_grid)
+    for p in cem:
+        if p.prior_weight > 0 and p.split == "val":
+            assert p.horizons == [budget.horizons[0]] and p.checkpoint == "grl"
+        assert not (p.checkpoint == "sft" and p.split == "val")
+    n_models = 2 * budget.seeds
+    test = [p for p in cem if p.split == "test"]
+    assert sum(p.checkpoint == "grl" and p.prior_weight == 0 for p in test) == n_models
+    assert sum(p.checkpoint == "sft" for p in test) == n_models * ("test" in budget.sft_splits)
+    chosen = min(budget.prior_grid)
+    assert sum(p.prior_weight == chosen for p in test) == n_models
+    assert all(list(p.horizons) == list(budget.horizons) for p in test)

@@ -206,6 +206,49 @@ def test_plan_stage_with_a_prior_writes_its_own_folder_and_the_report_labels_it(
     assert row_label("cem", "grl", "hyperbolic", prior=True) == "GeoWorld SFT+GRL (prior)"
 
 
+def test_prior_plans_record_the_score_and_the_error_split_compares_it(
+    tmp_path,
+    base,  # noqa: F811
+):
+    """A prior plan's search minimises energy + w·d(s1, goal)·cost, not the energy: the plans
+    file records that score for the plan and the ground truth (checked against an independent
+    float64 computation), and evaluate's model-vs-search split counts with it."""
+    import numpy as np
+
+    from geoworld_cli.data.features import FeatureStore
+
+    base_root, ds, _, model = base
+    run = new_run(tmp_path, base_root)
+    weight = 2.0
+    common = {"method": "cem", "horizons": [2], "samples": 16, "elites": 4, "iterations": 2}
+    prior_set = run_plan(run, PlanConfig(**common, prior_weight=weight)).sets[0]
+    plain_set = run_plan(run, PlanConfig(**common)).sets[0]
+    plans = read_plans(prior_set.plans_path)
+    assert "score_pred" not in read_plans(plain_set.plans_path)  # the energy is the score
+
+    store = FeatureStore.open(RunDir(base_root, create=False).path("extract"))
+    x = torch.from_numpy(store.episode_states(split_episodes(ds, 2)))
+    prior = fit_from_dataset(ds, PlanConfig().prior_smoothing, PlanConfig().prior_start)
+    with torch.no_grad():
+        s1, goal = model.encode(x[:, 0]), model.encode_target(x[:, -1])
+        d0 = model.energy(s1, goal).double()
+    for which in ("pred", "gt"):
+        seqs = torch.tensor(plans[which])
+        cost = prior.cost(seqs[:, None, :])[:, 0].double()
+        expect = torch.tensor(plans[f"energy_{which}"], dtype=torch.float64) + weight * d0 * cost
+        assert plans[f"score_{which}"] == pytest.approx(expect.tolist(), rel=1e-5, abs=1e-6)
+
+    sp, sg = np.array(plans["score_pred"]), np.array(plans["score_gt"])
+    failed = np.array([p != g for p, g in zip(plans["pred"], plans["gt"], strict=True)])
+    by_energy = np.array(plans["energy_gt"]) > np.array(plans["energy_pred"])
+    row = next(r for r in build_report([run])["rows"] if r["label"] == "GeoWorld SFT (prior)")
+    counts = row["errors"]["2"]["counts"]
+    assert counts["model_error"] == int((failed & (sg > sp)).sum())
+    assert counts["search_error"] == int((failed & (sg < sp)).sum())
+    # on these episodes the energy alone would split them otherwise (7 model errors, not 11)
+    assert int((failed & by_energy).sum()) != counts["model_error"]
+
+
 def test_prior_options_are_validated():
     with pytest.raises(ConfigError, match="prior_weight"):
         PlanConfig(method="retrieval", prior_weight=1.0).validate()
@@ -230,3 +273,26 @@ def test_cli_rejects_a_prior_weight_for_a_method_without_cem(tmp_path):
     assert res.exit_code == 2
     assert "prior_weight" in res.output and "Traceback" not in res.output
     assert "--prior-weight" in CliRunner().invoke(app, ["plan", "--help"]).output
+
+
+def test_error_split_of_a_prior_plan_without_scores_is_unknown_not_the_energy_one():
+    """A prior plan written before scores were recorded: its energies do not say whether the
+    search missed its own optimum, so no split is reported (None), while the same table with
+    scores is split by the scores."""
+    import numpy as np
+
+    from geoworld_cli.evaluation.aggregate import error_split
+    from geoworld_cli.evaluation.gather import PlanTable
+
+    pred, gt = np.array([[0, 1], [1, 0]]), np.array([[1, 0], [1, 1]])  # both failed
+    energies = {"energy_pred": np.array([1.0, 1.0]), "energy_gt": np.array([2.0, 2.0])}
+    common = {"episode_id": ["a", "b"], "task_id": ["t", "t"], "pred": pred, "gt": gt}
+    assert error_split(PlanTable(**common, **energies))["counts"]["model_error"] == 2
+    old = PlanTable(
+        **common, **energies, score_pred=np.full(2, np.nan), score_gt=np.full(2, np.nan)
+    )
+    assert error_split(old) is None
+    scored = PlanTable(
+        **common, **energies, score_pred=np.array([3.0, 1.0]), score_gt=np.array([2.5, 2.0])
+    )
+    assert error_split(scored)["counts"] == {"model_error": 1, "search_error": 1, "tie": 0}

@@ -222,13 +222,20 @@ def error_split(plans: PlanTable) -> dict[str, Any] | None:
     The planner minimises energy, so E(gt) < E(pred) means the search missed a better sequence
     (**search error**), E(gt) > E(pred) that the model scores the wrong plan better (**model
     error**); equal energies are ties. Fractions are of the failed episodes with both energies.
+    Where the search minimised a score (energy + step prior: ``plans.score_pred``), the split
+    compares that score, the objective the search actually had; a prior plan without scores
+    (written before they were recorded) has no split.
     """
-    known = np.isfinite(plans.energy_pred) & np.isfinite(plans.energy_gt)
+    if plans.score_pred is not None and plans.score_gt is not None:
+        v_pred, v_gt = plans.score_pred, plans.score_gt
+    else:
+        v_pred, v_gt = plans.energy_pred, plans.energy_gt
+    known = np.isfinite(v_pred) & np.isfinite(v_gt)
     if not known.any():
         return None
     failed = (plans.pred != plans.gt).any(axis=1)
     use = failed & known
-    e_pred, e_gt = plans.energy_pred[use], plans.energy_gt[use]
+    e_pred, e_gt = v_pred[use], v_gt[use]
     counts = {
         "model_error": int((e_gt > e_pred).sum()),
         "search_error": int((e_gt < e_pred).sum()),

@@ -113,7 +113,12 @@ class PlanSet:
 
 @dataclass
 class PlanTable:
-    """A plans.parquet in memory. pred, gt: (N, T) int64; energies: (N,) float64, NaN = null."""
+    """A plans.parquet in memory. pred, gt: (N, T) int64; energies: (N,) float64, NaN = null.
+
+    score_pred, score_gt: (N,) float64 for plans whose search minimised a score other than the
+    energy (CEM with a step prior: energy + weight · d(s1, goal) · prior cost), NaN where the
+    file predates the columns; None when the search minimised the energy itself.
+    """
 
     episode_id: list[str]
     task_id: list[str]
@@ -121,6 +126,8 @@ class PlanTable:
     gt: np.ndarray
     energy_pred: np.ndarray
     energy_gt: np.ndarray
+    score_pred: np.ndarray | None = None
+    score_gt: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.episode_id)
@@ -134,6 +141,8 @@ class PlanTable:
             self.gt[idx],
             self.energy_pred[idx],
             self.energy_gt[idx],
+            None if self.score_pred is None else self.score_pred[idx],
+            None if self.score_gt is None else self.score_gt[idx],
         )
 
 
@@ -295,6 +304,13 @@ def load_plans(ps: PlanSet) -> PlanTable:
     episode_ids = [str(e) for e in cols["episode_id"]]
     if len(set(episode_ids)) != n:
         raise DataError(path, "episode_id", "episode ids are not unique")
+    scores: dict[str, np.ndarray | None] = {"score_pred": None, "score_gt": None}
+    if ps.prior:  # the search minimised energy + prior; older files lack the scores (NaN)
+        for name in scores:
+            if name in table.column_names:
+                scores[name] = _float_column(table.column(name).to_pylist())
+            else:
+                scores[name] = np.full(n, math.nan)
     return PlanTable(
         episode_id=episode_ids,
         task_id=[str(t) for t in cols["task_id"]],
@@ -302,6 +318,7 @@ def load_plans(ps: PlanSet) -> PlanTable:
         gt=gt,
         energy_pred=_float_column(cols["energy_pred"]),
         energy_gt=_float_column(cols["energy_gt"]),
+        **scores,
     )
 
 

@@ -108,7 +108,9 @@ def render_markdown(report: dict[str, Any]) -> str:
             "",
             "Over failed episodes with both energies: search error = the ground truth has lower "
             "energy than the plan (the search missed it); model error = the ground truth has "
-            "higher energy (the model prefers the wrong plan). Percent of those episodes.",
+            "higher energy (the model prefers the wrong plan). Rows planned with a step prior "
+            "compare the score their search minimised (energy + prior) instead. Percent of those "
+            "episodes.",
             "",
             "| Method | T | failed | with energy | model error | search error | tie |",
             "|---|---:|---:|---:|---:|---:|---:|",

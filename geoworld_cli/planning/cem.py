@@ -132,6 +132,14 @@ def sample_categorical(probs: Tensor, n: int, gens: Sequence[torch.Generator]) -
 
 
 @torch.no_grad()
+def relative_prior_scale(model: RolloutModel, s1: Tensor, goal: Tensor, weight: float) -> Tensor:
+    """(E, 1) float32 on the CPU: ``weight * d(s1, goal)``, the factor of the prior cost in the
+    CEM score. The weight is relative to each episode's start-goal energy, so one value means
+    the same for the ball's geodesic distance and the Euclidean mean-L1 energy."""
+    start_energy = model.energy(s1, goal).detach().float().reshape(s1.shape[0], 1)
+    return weight * start_energy.clamp_min(1e-12).cpu()
+
+
 def categorical_cem(
     model: RolloutModel,
     s1: Tensor,
@@ -191,10 +199,7 @@ def categorical_cem(
     memo = SequenceMemo() if cfg.memo and cfg.sharing != "none" else None
     low_precision = cfg.precision == "bfloat16"
     if use_prior:
-        # The weight is relative to each episode's start-goal energy d(s_1, goal), so one value
-        # means the same for the ball's geodesic distance and the Euclidean mean-L1 energy.
-        start_energy = model.energy(s1, goal).detach().float().reshape(e, 1)
-        prior_scale = prior_weight * start_energy.clamp_min(1e-12).cpu()
+        prior_scale = relative_prior_scale(model, s1, goal, prior_weight)
     for _ in range(cfg.iterations):
         seqs = sample_categorical(probs, cfg.samples, gens)  # (E, N, T)
         seqs[:, 0] = probs.argmax(-1)
@@ -407,3 +412,15 @@ class CEMPlanner:
         )
         self.evaluated += res.evaluated
         return Plans(res.actions, res.energy)
+
+    def scores(self, episodes: Sequence, seqs: Tensor, energy: Tensor) -> Tensor | None:
+        """(E,) float64: the score this planner's search minimises for the (E, T) sequences
+        ``seqs`` of terminal energies ``energy``: ``energy + weight * d(s1, goal) * prior
+        cost``; None without a prior (the score is the energy)."""
+        if self.prior_cost is None or self.prior_weight <= 0:
+            return None
+        s1, goal = self.states(episodes)
+        with torch.no_grad():
+            scale = relative_prior_scale(self.model, s1, goal, self.prior_weight)[:, 0]
+        cost = self.prior_cost(seqs.cpu()[:, None, :])[:, 0]
+        return energy.detach().cpu().double() + scale.double() * cost.double()

@@ -4,7 +4,9 @@ Columns: episode_id, video_id, task_id, horizon, pred (list<int32>), gt (list<in
 energy_pred, energy_gt (float64; null for methods without a model), then method-specific
 columns (exhaustive: ``sequences`` searched; oracle: ``valid_sequences`` = number of length-T
 sequences reaching the true goal, ``reached``; retrieval: ``retrieved`` episode id,
-``retrieval_distance``). The schema metadata key ``geoworld`` holds a JSON object: the stage
+``retrieval_distance``; CEM with a step prior: ``score_pred``, ``score_gt`` = the score the
+search minimised, energy + weight · d(s1, goal) · prior cost, of the plan and of the ground
+truth). The schema metadata key ``geoworld`` holds a JSON object: the stage
 key, its config, its ``identity`` (``evaluation/identity.py``) and the planner's information.
 """
 

@@ -186,6 +186,14 @@ def _plan_horizon(
             s1, goal = states(block)
             gt = torch.tensor([list(e.actions) for e in block], dtype=torch.int64)
             energies_gt.append(terminal_energy(model, s1, gt.to(s1.device), goal, cfg.max_batch))
+            score = getattr(planner, "scores", None)
+            if score is not None and plans.energy is not None:
+                # What the search minimised, where it is not the energy (a step prior): the
+                # model-vs-search error split of evaluate compares these.
+                s_pred = score(block, plans.actions, plans.energy)
+                if s_pred is not None:
+                    extras.setdefault("score_pred", []).append(s_pred)
+                    extras.setdefault("score_gt", []).append(score(block, gt, energies_gt[-1]))
         if progress is not None:
             progress(key, min(len(episodes), lo + len(block)), len(episodes))
     elapsed = time.perf_counter() - t0

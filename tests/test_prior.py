@@ -6,6 +6,7 @@ import itertools
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from test_cem import problem, seeds_for
@@ -213,8 +214,6 @@ def test_prior_plans_record_the_score_and_the_error_split_compares_it(
     """A prior plan's search minimises energy + w·d(s1, goal)·cost, not the energy: the plans
     file records that score for the plan and the ground truth (checked against an independent
     float64 computation), and evaluate's model-vs-search split counts with it."""
-    import numpy as np
-
     from geoworld_cli.data.features import FeatureStore
 
     base_root, ds, _, model = base
@@ -279,8 +278,6 @@ def test_error_split_of_a_prior_plan_without_scores_is_unknown_not_the_energy_on
     """A prior plan written before scores were recorded: its energies do not say whether the
     search missed its own optimum, so no split is reported (None), while the same table with
     scores is split by the scores."""
-    import numpy as np
-
     from geoworld_cli.evaluation.aggregate import error_split
     from geoworld_cli.evaluation.gather import PlanTable
 

@@ -413,13 +413,13 @@ class CEMPlanner:
         self.evaluated += res.evaluated
         return Plans(res.actions, res.energy)
 
-    def scores(self, episodes: Sequence, seqs: Tensor, energy: Tensor) -> Tensor | None:
+    def scores(self, s1: Tensor, goal: Tensor, seqs: Tensor, energy: Tensor) -> Tensor | None:
         """(E,) float64: the score this planner's search minimises for the (E, T) sequences
-        ``seqs`` of terminal energies ``energy``: ``energy + weight * d(s1, goal) * prior
-        cost``; None without a prior (the score is the energy)."""
+        ``seqs`` from the (E, S) states ``s1`` to ``goal`` (``self.states`` of the episodes),
+        of terminal energies ``energy``: ``energy + weight * d(s1, goal) * prior cost``; None
+        without a prior (the score is the energy)."""
         if self.prior_cost is None or self.prior_weight <= 0:
             return None
-        s1, goal = self.states(episodes)
         with torch.no_grad():
             scale = relative_prior_scale(self.model, s1, goal, self.prior_weight)[:, 0]
         cost = self.prior_cost(seqs.cpu()[:, None, :])[:, 0]

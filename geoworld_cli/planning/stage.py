@@ -190,10 +190,11 @@ def _plan_horizon(
             if score is not None and plans.energy is not None:
                 # What the search minimised, where it is not the energy (a step prior): the
                 # model-vs-search error split of evaluate compares these.
-                s_pred = score(block, plans.actions, plans.energy)
+                s_pred = score(s1, goal, plans.actions, plans.energy)
                 if s_pred is not None:
+                    s_gt = score(s1, goal, gt, energies_gt[-1])
                     extras.setdefault("score_pred", []).append(s_pred)
-                    extras.setdefault("score_gt", []).append(score(block, gt, energies_gt[-1]))
+                    extras.setdefault("score_gt", []).append(s_gt)
         if progress is not None:
             progress(key, min(len(episodes), lo + len(block)), len(episodes))
     elapsed = time.perf_counter() - t0

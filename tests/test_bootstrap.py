@@ -179,3 +179,24 @@ def test_cli_evaluate_out_settings_column_and_compare(tmp_path):
     assert "sft.lam" in res.output and "±14.14" in res.output and "90.00" in res.output
     res = runner.invoke(app, [*args, "--compare", "GeoWorld", "2"])
     assert res.exit_code == 2 and "no row has this label" in res.output
+
+
+def test_cli_compare_repeats_and_every_pair_is_reported(tmp_path):
+    runs = []
+    for lam, k in ((0.25, 0), (0.75, 1)):
+        run = _model_run(tmp_path, f"lam{lam}", "hyperbolic", 0, lam)
+        write_plan(run, "cem", "sft", 3, _flip(_perfect(CASE), k))
+        runs.append(run)
+    args = ["evaluate", *sum((["--run", str(r.root)] for r in runs), []), "--resamples", "500"]
+    res = runner.invoke(app, [*args, "--compare", "1", "2", "--compare", "2", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    comps = json.loads(res.stdout)["report"]["comparisons"]
+    labels = ["GeoWorld SFT [sft.lam=0.25]", "GeoWorld SFT [sft.lam=0.75]"]
+    assert [(c["a"], c["b"]) for c in comps] == [tuple(labels), tuple(reversed(labels))]
+    # λ 0.25 flips 0 of 5 successes (SR 100), λ 0.75 flips 1 (SR 80): A − B = ±20
+    diffs = [c["metrics"]["sr"]["diff"] for c in comps]
+    assert diffs == pytest.approx([20.0, -20.0])
+    res = runner.invoke(app, [*args, "--compare", "1", "2", "--compare", "2"])
+    assert res.exit_code == 2 and "--compare takes two rows" in res.output
+    res = runner.invoke(app, [*args, "stray"])
+    assert res.exit_code == 2 and "unexpected argument(s) 'stray'" in res.output

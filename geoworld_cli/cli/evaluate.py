@@ -23,6 +23,7 @@ from geoworld_cli.cli.common import (
 )
 from geoworld_cli.cli.options import Given, config_options, field_help, stage_config
 from geoworld_cli.cli.tables import comparison_table, results_table
+from geoworld_cli.errors import ConfigError
 from geoworld_cli.evaluation.config import EvaluateConfig
 
 RunsOpt = runs_option(
@@ -34,7 +35,25 @@ RunsOpt = runs_option(
 
 def register(app: typer.Typer) -> None:
     """Add ``evaluate`` to the app."""
-    app.command("evaluate")(evaluate)
+    # Extra arguments carry the B of each repeated ``--compare A B`` (see compare_pairs).
+    app.command("evaluate", context_settings={"allow_extra_args": True})(evaluate)
+
+
+def compare_pairs(firsts: list[str], extras: list[str]) -> list[list[str]]:
+    """The pairs of ``--compare A B [--compare C D ...]``.
+
+    Typer cannot repeat a two-value option, so ``--compare`` takes one value (A, C, ...) and
+    each pair's second value (B, D, ...) is left among the command's extra arguments, in
+    order: the i-th A pairs with the i-th extra argument. Any other count is a usage error.
+    """
+    if len(extras) != len(firsts):
+        if not firsts:
+            raise ConfigError(f"unexpected argument(s) {' '.join(map(repr, extras))}")
+        raise ConfigError(
+            f"--compare takes two rows, A and B (got {len(firsts)} --compare with "
+            f"{len(extras)} second value(s)); repeat it as --compare A B --compare C D"
+        )
+    return [[a, b] for a, b in zip(firsts, extras, strict=True)]
 
 
 @handle_errors
@@ -48,14 +67,19 @@ def evaluate(
         ),
     ] = None,
     compare: Annotated[
-        tuple[str, str] | None,
-        typer.Option("--compare", help=field_help(EvaluateConfig, "compare")),
+        list[str] | None,
+        typer.Option(
+            "--compare",
+            metavar="A B",
+            help=field_help(EvaluateConfig, "compare") + " Repeat for more pairs.",
+        ),
     ] = None,
     from_run: FromOpt = None,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     *,
+    ctx: typer.Context,
     given: Given,
 ) -> None:
     """Gather the plans of every --run and write RUN/eval/results.md and results.json.
@@ -70,8 +94,9 @@ def evaluate(
     """
     from geoworld_cli.evaluation.evaluate import run_evaluate
 
-    if compare:
-        given["compare"] = [list(compare)]
+    pairs = compare_pairs(list(compare or []), list(ctx.args))
+    if pairs:
+        given["compare"] = pairs
     cfg = stage_config(EvaluateConfig, config, "evaluate", given)
     paths = list(run) if run else [DEFAULT_RUN]
     runs = [open_run(p, from_run, create=False) for p in paths]  # after the config is valid

@@ -34,6 +34,7 @@ import typer
 
 #: The keyword a generated command receives its command-line config values as.
 GIVEN = "given"
+CTX = "ctx"  # a command parameter of this name receives the Click context
 Given = dict[str, Any]
 _CTX = "_typer_ctx"
 
@@ -94,11 +95,13 @@ def field_options(cls: type) -> list[tuple[str, inspect.Parameter]]:
 def config_options(cls: type, exclude: tuple[str, ...] = ()) -> Callable[[Callable], Callable]:
     """Decorate a command: add the options of ``cls``'s fields (less ``exclude``, which the
     command declares itself) after its own ``config`` parameter (or its first one), and call it
-    with ``given`` = the fields typed on the command line."""
+    with ``given`` = the fields typed on the command line (and ``ctx`` = the Click context,
+    where the command declares a ``ctx`` parameter)."""
 
     def decorate(fn: Callable) -> Callable:
         own = [p for p in inspect.signature(fn, eval_str=True).parameters.values()]
-        own = [p for p in own if p.name != GIVEN]
+        wants_ctx = any(p.name == CTX for p in own)
+        own = [p for p in own if p.name not in (GIVEN, CTX)]
         generated = [(n, p) for n, p in field_options(cls) if n not in exclude]
         names = [n for n, _ in generated]
         clash = set(names) & {p.name for p in own}
@@ -121,6 +124,8 @@ def config_options(cls: type, exclude: tuple[str, ...] = ()) -> Callable[[Callab
                 value = kwargs.pop(name)
                 if _from_command_line(context, name):
                     given[name] = value
+            if wants_ctx:
+                kwargs[CTX] = context
             return fn(**kwargs, given=given)
 
         command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

@@ -50,8 +50,7 @@ class EvaluateConfig:
         [],
         "Two rows A B (each a label as printed, e.g. 'GeoWorld SFT', or a 1-based row number "
         "such as 3): the paired bootstrap 95% interval of A − B in SR / mAcc / mIoU over their "
-        "common episodes (more pairs: compare = [[A, B], ...] in the recipe's [evaluate] "
-        "table).",
+        "common episodes (in a recipe's [evaluate] table: compare = [[A, B], ...]).",
         cli=False,
     )
     default_compare: bool = setting(

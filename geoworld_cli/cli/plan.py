@@ -72,7 +72,7 @@ def plan(
     methods = method or [section.get("method", "cem")]
     any_model = any(m in ("cem", "exhaustive") for m in methods)
     any_cem = "cem" in methods
-    prior_keys = ("prior_weight", "prior_smoothing", "prior_start")
+    prior_keys = ("prior_weight", "prior_smoothing", "prior_start", "prior_proposals")
     configs = []
     for m in methods:  # every config is validated before the run directory is touched
         uses_model = m in ("cem", "exhaustive")

@@ -7,9 +7,10 @@
   them), less the seeds, the fields the label already shows (method, checkpoint, geometry,
   objective, task restriction, horizon) and the speed-only fields (:data:`IGNORED_FIELDS`).
 * **Seed groups**: rows with the same method, checkpoint, geometry, objective, restriction,
-  prior and settings that differ only in their seeds (:data:`SEED_FIELDS`, all distinct) form one
-  entry: per horizon the mean and the sample standard deviation (ddof 1) over the seeds of SR /
-  mAcc / mIoU (``sr``, ``sr_std``, ...), the per-seed values, ``seeds`` and ``episodes``.
+  prior, prior proposals and settings that differ only in their seeds (:data:`SEED_FIELDS`,
+  all distinct) form one entry: per horizon the mean and the sample standard deviation
+  (ddof 1) over the seeds of SR / mAcc / mIoU (``sr``, ``sr_std``, ...), the per-seed values,
+  ``seeds`` and ``episodes``.
 """
 
 from __future__ import annotations
@@ -142,6 +143,7 @@ def group_rows(rows: list[Row]) -> list[Group]:
             row.objective,
             row.restricted,
             row.prior,
+            row.proposals,
             shared,
         )
         buckets.setdefault(key, []).append((row, settings))
@@ -169,6 +171,7 @@ def label_groups(groups: list[Group], columns: list[str]) -> None:
             g.first.restricted,
             g.first.prior,
             objective=g.first.objective,
+            proposals=g.first.proposals,
         )
     by_label: dict[str, list[Group]] = {}
     for g in groups:
@@ -296,6 +299,7 @@ def group_entry(
         "objective": first.objective,
         "restrict_to_task": first.restricted,
         "prior": first.prior,
+        "prior_proposals": first.proposals,
         "seeds": len(g.members),
         "seed_values": g.seeds,
         "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in g.settings.items()},

@@ -75,6 +75,7 @@ class PlanSet:
     geometry: str | None = None  # "hyperbolic" | "euclidean" | None (no model involved)
     restricted: bool = False  # candidates restricted to the episode's task
     prior: bool = False  # CEM score with the step prior
+    proposals: bool = False  # CEM samples partly proposed by the step prior
     identity: dict[str, Any] = field(default_factory=dict)  # summary.json "identity"
 
     @classmethod
@@ -91,6 +92,7 @@ class PlanSet:
             geometry=ident.get("geometry") if uses_model else None,
             restricted=ident["restrict_to_task"],
             prior=float(ident["prior_weight"]) > 0,
+            proposals=float(ident.get("prior_proposals") or 0.0) > 0,
             identity=ident,
         )
 
@@ -159,6 +161,7 @@ class Row:
     prior: bool = False
     plan_sets: dict[int, PlanSet] = field(default_factory=dict)  # horizon -> plan set
     objective: str | None = None  # "paper" / "anticollapse" for a model row (None: not recorded)
+    proposals: bool = False  # CEM samples partly proposed by the step prior
 
 
 # --------------------------------------------------------------------------------- gathering
@@ -205,13 +208,14 @@ def row_label(
     restricted: bool = False,
     prior: bool = False,
     objective: str | None = None,
+    proposals: bool = False,
 ) -> str:
     """Paper-style label, e.g. ("cem", "grl", "hyperbolic") -> "GeoWorld SFT+GRL".
 
     A non-CEM search over a model names the method, a task-restricted plan says so:
     ("exhaustive", "sft", "euclidean", True) -> "Euclidean SFT (Exhaustive, task)", and so does
     a plan with the step prior: ("cem", "grl", "hyperbolic", prior=True) ->
-    "GeoWorld SFT+GRL (prior)".
+    "GeoWorld SFT+GRL (prior)"; one whose samples the prior partly proposed adds "proposals".
     """
     method_name = METHOD_NAMES.get(method, method.capitalize())
     extras = []
@@ -228,6 +232,8 @@ def row_label(
         extras.append("task")
     if prior:
         extras.append("prior")
+    if proposals:
+        extras.append("proposals")
     return f"{base} ({', '.join(extras)})" if extras else base
 
 
@@ -239,14 +245,15 @@ def build_rows(runs: list[RunDir], split: str = "test") -> list[Row]:
         for ps in find_plan_sets(run, split):
             parts = (ps.method, ps.checkpoint, ps.geometry, ps.restricted, ps.prior, ps.objective)
             tag = ps.tag
-            label = row_label(*parts[:5], objective=ps.objective)
+            label = row_label(*parts[:5], objective=ps.objective, proposals=ps.proposals)
             row = rows.setdefault(
-                (run_index, *parts, tag),
+                (run_index, *parts, ps.proposals, tag),
                 Row(
                     label + (f" {{{tag}}}" if tag else ""),
                     run,
                     *parts[:5],
                     objective=ps.objective,
+                    proposals=ps.proposals,
                 ),
             )
             row.plan_sets[ps.horizon] = ps
@@ -261,6 +268,7 @@ def build_rows(runs: list[RunDir], split: str = "test") -> list[Row]:
             kv[1].objective or "",
             kv[1].restricted,
             kv[1].prior,
+            kv[1].proposals,
             kv[0][0],
         ),
     )

@@ -13,6 +13,7 @@ Fields (every method writes every field; ``None`` where it does not apply):
 | ``split`` | the episodes planned: ``"test"``, ``"val"``, ... |
 | ``restrict_to_task`` | candidates restricted to the episode's task steps, bool |
 | ``prior_weight`` | weight of the step prior in CEM's score, float (0.0 = none) |
+| ``prior_proposals`` | share of CEM samples the step prior proposed (0.0 = none; may be absent) |
 | ``tag`` | the ``--tag`` of the stage, ``""`` if none |
 | ``plan_seed`` | the plan stage's seed |
 | ``cem_budget`` | ``{"samples", "elites", "iterations"}`` for cem, else None |
@@ -47,6 +48,7 @@ PLAN_FIELDS = (
     "split",
     "restrict_to_task",
     "prior_weight",
+    "prior_proposals",
     "tag",
     "plan_seed",
     "cem_budget",
@@ -124,6 +126,7 @@ def plan_identity(run: RunDir, cfg: Any, horizon: int) -> dict[str, Any]:
         "split": cfg.split,
         "restrict_to_task": bool(cfg.restrict_to_task),
         "prior_weight": float(cfg.prior_weight) if cfg.uses_prior else 0.0,
+        "prior_proposals": float(cfg.prior_proposals) if cfg.uses_proposals else 0.0,
         "tag": cfg.tag,
         "plan_seed": cfg.seed,
         "cem_budget": (
@@ -186,6 +189,11 @@ def _check_types(path: Path, ident: dict[str, Any]) -> None:
         value = ident[name]
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             raise DataError(path, f"identity.{name}", f"got {value!r}, expected {expected}")
+    proposals = ident.get("prior_proposals", 0.0)
+    if isinstance(proposals, bool) or not isinstance(proposals, int | float):
+        raise DataError(
+            path, "identity.prior_proposals", f"got {proposals!r}, expected a number in [0, 1)"
+        )
     if ident["horizon"] < 1:
         raise DataError(path, "identity.horizon", f"got {ident['horizon']}, expected >= 1")
     geometry = ident.get("geometry")

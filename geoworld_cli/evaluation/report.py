@@ -114,7 +114,7 @@ def default_pairs(groups: list[Group]) -> list[tuple[Group, Group]]:
             )
         )
         f = g.first
-        key = (f.method, f.checkpoint, f.objective, f.restricted, f.prior, shared)
+        key = (f.method, f.checkpoint, f.objective, f.restricted, f.prior, f.proposals, shared)
         buckets.setdefault(key, {}).setdefault(f.geometry, []).append(g)
     pairs = []
     for by_geometry in buckets.values():

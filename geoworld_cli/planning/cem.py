@@ -116,6 +116,10 @@ class CEMResult:
     std: Tensor | None = None
 
 
+#: ``(n, T, generators, allowed (E, A) bool or None) -> (E, n, T) int64`` sequence sampler.
+Proposal = Callable[[int, int, Sequence[torch.Generator], Tensor | None], Tensor]
+
+
 def sample_categorical(probs: Tensor, n: int, gens: Sequence[torch.Generator]) -> Tensor:
     """(E, T, A) probabilities -> (E, n, T) int64 draws, episode e drawn with ``gens[e]``.
 
@@ -151,6 +155,8 @@ def categorical_cem(
     allowed: Tensor | None = None,
     prior_cost: Callable[[Tensor], Tensor] | None = None,
     prior_weight: float = 0.0,
+    proposal: Proposal | None = None,
+    proposal_fraction: float = 0.0,
 ) -> CEMResult:
     """Plan step-label sequences of length ``horizon`` for E episodes.
 
@@ -169,6 +175,13 @@ def categorical_cem(
             the returned ``energy`` stays the model's terminal energy of the returned plan.
             Without it (or with weight 0) the search is exactly the energy-only one.
         prior_weight: weight of ``prior_cost`` (>= 0).
+        proposal: optional sampler ``(n, T, gens, allowed) -> (E, n, T) int64`` (e.g.
+            ``TransitionPrior.sample``); with ``proposal_fraction`` f > 0, the last
+            round(f * N) of every iteration's N samples are its draws instead of the per-step
+            categorical's (sample 0 stays the distribution's mode). It changes where the
+            search looks, not what it minimises; elites from either source refit the
+            categorical. Off (f = 0) the search is exactly the one without it.
+        proposal_fraction: f in [0, 1).
 
     Returns:
         :class:`CEMResult` with the best sequence seen per episode and its energy.
@@ -176,6 +189,11 @@ def categorical_cem(
     cfg.validate()
     check(prior_weight >= 0, "prior_weight", prior_weight, "a number >= 0")
     use_prior = prior_cost is not None and prior_weight > 0
+    check(
+        0.0 <= proposal_fraction < 1.0, "prior_proposals", proposal_fraction, "a number in [0, 1)"
+    )
+    n_proposed = round(proposal_fraction * cfg.samples) if proposal is not None else 0
+    n_proposed = min(n_proposed, cfg.samples - 1)
     check_states(s1, goal)
     e = s1.shape[0]
     if horizon < 1:
@@ -203,6 +221,8 @@ def categorical_cem(
     for _ in range(cfg.iterations):
         seqs = sample_categorical(probs, cfg.samples, gens)  # (E, N, T)
         seqs[:, 0] = probs.argmax(-1)
+        if n_proposed > 0:
+            seqs[:, cfg.samples - n_proposed :] = proposal(n_proposed, horizon, gens, mask)
         with torch.autocast(s1.device.type, torch.bfloat16, enabled=low_precision):
             energies, n_eval = score_sequences(
                 model, s1, goal, seqs, num_actions, cfg.max_batch, cfg.sharing, memo
@@ -366,6 +386,8 @@ class CEMPlanner:
         task_mask: optional ``episodes -> (E, A) bool`` candidate mask (task restriction).
         prior_cost, prior_weight: optional step-sequence prior added to the CEM score
             (``categorical_cem``; e.g. ``prior.TransitionPrior.cost``).
+        proposal, proposal_fraction: optional sampler of a share of CEM's samples
+            (``categorical_cem``; e.g. ``prior.TransitionPrior.sample``).
     """
 
     name = "cem"
@@ -380,11 +402,15 @@ class CEMPlanner:
         task_mask: Callable[[Sequence], Tensor] | None = None,
         prior_cost: Callable[[Tensor], Tensor] | None = None,
         prior_weight: float = 0.0,
+        proposal: Proposal | None = None,
+        proposal_fraction: float = 0.0,
     ):
         cfg.validate()
         check(prior_weight >= 0, "prior_weight", prior_weight, "a number >= 0")
         self.prior_cost = prior_cost
         self.prior_weight = prior_weight
+        self.proposal = proposal
+        self.proposal_fraction = proposal_fraction
         self.model = model
         self.states = states
         self.num_actions = num_actions
@@ -409,6 +435,8 @@ class CEMPlanner:
             allowed,
             self.prior_cost,
             self.prior_weight,
+            self.proposal,
+            self.proposal_fraction,
         )
         self.evaluated += res.evaluated
         return Plans(res.actions, res.energy)

@@ -115,6 +115,14 @@ class PlanConfig:
         "Start distribution of the step prior: window (default; every step, since an episode "
         "may start anywhere in a video) or video (first steps of the videos).",
     )
+    prior_proposals: float = setting(
+        0.0,
+        "cem only: fraction f in [0, 1) of every CEM iteration's samples drawn from the step "
+        "prior's Markov chain (restricted to the candidate actions) instead of the per-step "
+        "categorical: the search starts from likely step orders. It changes where CEM looks, "
+        "not what it minimises (with --prior-weight 0 the score is still the energy alone). "
+        "0 (default) = off; > 0 labels the stage '..._proposals'.",
+    )
     tag: str = setting(
         "",
         "Suffix of the stage names (letters, digits, _), so that variants of one method, e.g. "
@@ -189,6 +197,19 @@ class PlanConfig:
                 f"0 for method {self.method} (the step prior only enters CEM's score)",
             )
         check(
+            math.isfinite(self.prior_proposals) and 0 <= self.prior_proposals < 1,
+            "prior_proposals",
+            self.prior_proposals,
+            "a fraction in [0, 1) (0 = CEM samples from its own distribution only)",
+        )
+        if self.prior_proposals > 0:
+            check(
+                self.method == "cem",
+                "prior_proposals",
+                self.prior_proposals,
+                f"0 for method {self.method} (the prior proposes CEM samples only)",
+            )
+        check(
             math.isfinite(self.prior_smoothing) and self.prior_smoothing >= 0,
             "prior_smoothing",
             self.prior_smoothing,
@@ -223,13 +244,19 @@ class PlanConfig:
         return self.method == "cem" and self.prior_weight > 0
 
     @property
+    def uses_proposals(self) -> bool:
+        return self.method == "cem" and self.prior_proposals > 0
+
+    @property
     def label(self) -> str:
         """The method as it appears in stage keys: ``cem``, ``cem_task`` (task restriction),
-        ``cem_prior`` (step prior) or ``cem_task_prior`` (both; always in this order)."""
+        ``cem_prior`` (step prior in the score), ``cem_proposals`` (prior proposals), or
+        several, always in this order (``cem_task_prior_proposals``)."""
         return (
             self.method
             + ("_task" if self.restrict_to_task else "")
             + ("_prior" if self.uses_prior else "")
+            + ("_proposals" if self.uses_proposals else "")
         )
 
     def stage_name(self, horizon: int) -> str:
@@ -253,6 +280,8 @@ class PlanConfig:
             keep |= {"precision"}
             if self.uses_prior:  # without a prior the config (and its hash) is as before
                 keep |= {"prior_weight", "prior_smoothing", "prior_start"}
+            if self.uses_proposals:  # likewise without proposals
+                keep |= {"prior_proposals", "prior_smoothing", "prior_start"}
         elif self.method == "exhaustive":
             keep |= {"exhaustive_limit", "goal_projection"}
         elif self.method == "retrieval":

@@ -111,6 +111,32 @@ class TransitionPrior:
             total = total + log_tr[seqs[..., :-1], seqs[..., 1:]].sum(-1)
         return (-total / seqs.shape[-1]).to(torch.float32)
 
+    def sample(
+        self,
+        n: int,
+        horizon: int,
+        gens: Sequence[torch.Generator],
+        allowed: Tensor | None = None,
+    ) -> Tensor:
+        """(E, n, T) int64 ancestral draws from the chain, episode e with ``gens[e]``.
+
+        ``allowed``: optional (E, A) bool candidate mask; the chain is restricted to it (start
+        and every transition renormalised over the allowed labels; where none of them has
+        probability > 0, uniform over them). Without it E = len(gens).
+        """
+        e, a = len(gens), self.num_actions
+        mask = torch.ones(e, a, dtype=torch.bool) if allowed is None else allowed.cpu()
+        if mask.shape != (e, a):
+            raise ValueError(f"allowed must be ({e}, {a}), got {tuple(mask.shape)}")
+        maskf = mask.to(torch.float64)
+        out = torch.empty(e, n, horizon, dtype=torch.int64)
+        probs = (self.start[None, :] * maskf)[:, None, :].expand(e, n, a)  # (E, n, A)
+        for t in range(horizon):
+            out[:, :, t] = _draw(probs, maskf, gens)
+            if t + 1 < horizon:
+                probs = self.transition[out[:, :, t]] * maskf[:, None, :]
+        return out
+
     def most_likely(self, horizon: int) -> tuple[list[int], float]:
         """The lowest-cost sequence of length ``horizon`` (Viterbi) and its cost."""
         log_tr = self.transition.log()
@@ -139,6 +165,20 @@ class TransitionPrior:
             "transitions": int(self.transition_counts.sum()),
             "observed_pairs": int((self.transition_counts > 0).sum()),
         }
+
+
+def _draw(weights: Tensor, maskf: Tensor, gens: Sequence[torch.Generator]) -> Tensor:
+    """(E, n, A) float64 unnormalised weights -> (E, n) int64 inverse-CDF draws, row e with
+    ``gens[e]``; a row of zero total draws uniformly over the (E, A) mask ``maskf``."""
+    total = weights.sum(-1, keepdim=True)
+    weights = torch.where(total > 0, weights, maskf[:, None, :].expand_as(weights))
+    cdf = weights.cumsum(-1)
+    u = torch.empty(weights.shape[:2], dtype=torch.float64)
+    for i, g in enumerate(gens):
+        u[i] = 1.0 - torch.rand(weights.shape[1], generator=g, dtype=torch.float64)  # (0, 1]
+    u = u * cdf[..., -1]
+    idx = torch.searchsorted(cdf.contiguous(), u[..., None].contiguous())[..., 0]
+    return idx.clamp_(max=weights.shape[-1] - 1)
 
 
 def _normalise(counts: Tensor) -> Tensor:

@@ -78,12 +78,13 @@ def build_cem(ctx: PlannerContext):
         sharing=cfg.sharing,
         precision=cfg.precision,
     )
-    prior_cost = None
-    if cfg.uses_prior:
+    prior_cost = proposal = None
+    if cfg.uses_prior or cfg.uses_proposals:
         from geoworld_cli.planning.prior import fit_from_dataset
 
         prior = fit_from_dataset(ctx.ds, cfg.prior_smoothing, cfg.prior_start)
-        prior_cost = prior.cost
+        prior_cost = prior.cost if cfg.uses_prior else None
+        proposal = prior.sample if cfg.uses_proposals else None
         ctx.info["prior"] = prior.to_dict()
     return CEMPlanner(
         ctx.model,
@@ -94,6 +95,8 @@ def build_cem(ctx: PlannerContext):
         ctx.mask,
         prior_cost,
         cfg.prior_weight,
+        proposal,
+        cfg.prior_proposals,
     )
 
 

@@ -22,6 +22,9 @@ Step prior (cem only, off by default): with ``prior_weight`` w > 0, CEM minimise
 labels fitted on the *train* split's videos only (``prior.py``; Laplace pseudo-count
 ``prior_smoothing``, start distribution ``prior_start``). ``energy_pred`` stays the model's
 terminal energy; ``summary.json`` records the weight and the fitted prior (key ``prior``).
+With ``prior_proposals`` f > 0 the same chain proposes a share f of every CEM iteration's
+samples (``TransitionPrior.sample``): the search starts from likely step orders, while what it
+minimises stays as above (the energy alone when w = 0).
 
 Only fields that change the plans enter the stage's config hash: ``max_batch``, ``device``,
 ``sharing`` and ``episode_block`` are performance knobs (recorded in ``summary.json``); they
@@ -217,6 +220,7 @@ def _plan_horizon(
         "split": cfg.split,
         "restrict_to_task": cfg.restrict_to_task,
         "prior_weight": cfg.prior_weight if cfg.uses_prior else 0.0,
+        "prior_proposals": cfg.prior_proposals if cfg.uses_proposals else 0.0,
         "episodes": len(episodes),
         "dropped_episodes": dropped,
         "elapsed_s": round(elapsed, 4),

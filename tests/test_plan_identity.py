@@ -108,6 +108,7 @@ def _expected(cfg: PlanConfig, horizon: int, base_root, model) -> dict:
         "split": "test",
         "restrict_to_task": cfg.restrict_to_task,
         "prior_weight": cfg.prior_weight,
+        "prior_proposals": cfg.prior_proposals,
         "tag": cfg.tag,
         "plan_seed": cfg.seed,
         "cem_budget": (
@@ -131,6 +132,7 @@ def test_every_method_writes_its_identity(tmp_path, base):  # noqa: F811
         PlanConfig(
             method="cem", horizons=[2], samples=16, elites=4, iterations=2, prior_weight=0.5, seed=3
         ),
+        PlanConfig(method="cem", horizons=[2], samples=16, elites=4, prior_proposals=0.25),
         PlanConfig(method="exhaustive", horizons=[2], restrict_to_task=True, tag="x1"),
         PlanConfig(method="random", horizons=[2], seed=7),
         PlanConfig(method="retrieval", horizons=[2]),

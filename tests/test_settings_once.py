@@ -53,9 +53,24 @@ def _configs():
     ]
 
 
+#: Fields added after the pin, with the value that leaves every stage as before (a plan
+#: stage's hash leaves them out at that value: ``PlanConfig.stage_config``).
+ADDED_SINCE = {"PlanConfig": {"prior_proposals": 0.0}}
+
+
+def pinned_hash(cfg) -> str:
+    """config_hash of ``cfg`` without the fields added since the pin, which must hold their
+    neutral value (else the hash includes them and differs, as it should)."""
+    values = to_jsonable(cfg)
+    for name, neutral in ADDED_SINCE.get(type(cfg).__name__, {}).items():
+        if values.get(name) == neutral:
+            values.pop(name)
+    return config_hash(values)
+
+
 @pytest.mark.parametrize("cls", _configs(), ids=lambda c: c.__name__)
 def test_default_config_hashes_are_those_of_before(cls):
-    assert config_hash(cls()) == DEFAULT_HASHES[cls.__name__]
+    assert pinned_hash(cls()) == DEFAULT_HASHES[cls.__name__]
 
 
 def test_training_hashes_with_settings_are_those_of_before():
@@ -284,7 +299,7 @@ def demo_stages(case: str, tmp_path: Path, monkeypatch) -> list[tuple[str, objec
 @pytest.mark.parametrize("case", sorted(DEMO_STAGE_HASHES))
 def test_demo_builds_the_pinned_stage_configs(case, tmp_path, monkeypatch):
     built = demo_stages(case, tmp_path, monkeypatch)
-    assert config_hash([(name, config_hash(cfg)) for name, cfg in built]) == DEMO_STAGE_HASHES[case]
+    assert config_hash([(name, pinned_hash(cfg)) for name, cfg in built]) == DEMO_STAGE_HASHES[case]
 
 
 @pytest.mark.parametrize("case", ["test", "demo", "benchmark"])

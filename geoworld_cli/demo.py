@@ -13,7 +13,9 @@ Layout under the demo folder ``DIR``::
 
 Clean protocol: the one tuned choice, the step-prior weight, is chosen on validation episodes
 (the training videos sft/grl held out, ``plan --split val``) with the first seed's models of
-both geometries; the test episodes are planned once per model, after it. Runs that differ only
+both geometries; the test episodes are planned once per model, after it. The prior rows also
+let the prior propose a share of CEM's samples (``PRIOR_PROPOSALS``, chosen on validation
+episodes once, docs/RESULTS.md); the pure-energy rows are the paper's planner, unchanged. Runs that differ only
 by seed are aggregated by ``evaluate`` (mean ± std, paired bootstrap hyperbolic − Euclidean).
 
 Every sub-stage is an ordinary stage with its own manifest record, so a rerun (after a kill,
@@ -40,6 +42,10 @@ BASELINES = ("random", "retrieval", "oracle")
 #: Candidate weights of the step-transition prior (relative to each episode's start-goal
 #: energy), chosen on validation episodes by the mean SR of both geometries at the first T.
 PRIOR_GRID = (0.03, 0.1, 0.3)
+#: Share of the CEM samples the step prior proposes in the prior rows (``plan
+#: --prior-proposals``): chosen on validation episodes (docs/RESULTS.md, benchmark world, T=4,
+#: weight x share grid {0.1, 0.3} x {0.5, 0.9}, mean SR of both geometries' first seed).
+PRIOR_PROPOSALS = 0.9
 
 
 @dataclass
@@ -122,6 +128,8 @@ class Budget:
     sft_splits: tuple[str, ...] = ("test",)
     #: Candidate step-prior weights, chosen on val at the first horizon.
     prior_grid: tuple[float, ...] = PRIOR_GRID
+    #: Share of CEM samples the prior proposes in the prior rows (0 = CEM's own samples only).
+    prior_proposals: float = PRIOR_PROPOSALS
 
     def with_options(self, cfg: DemoConfig) -> Budget:
         """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
@@ -316,6 +324,7 @@ def run_demo(
             "seed": seed,
             "split": split,
             "prior_weight": prior_weight,
+            "prior_proposals": budget.prior_proposals if prior_weight > 0 else 0.0,
         }
 
     def body(ctx):

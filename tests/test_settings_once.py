@@ -236,12 +236,13 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
 #: Hash of the (stage, config hash) list run_demo builds per case. First pinned on c65bdf5 (the
 #: 13-argument positional budgets, to show the declared-once budgets built the same stages);
 #: re-pinned when the presets were resized to their measured times (demo: T = 3, 4, SFT 400 +
-#: GRL 200, CEM 128/16/4; no preset plans the SFT checkpoint on val any more).
+#: GRL 200, CEM 128/16/4; no preset plans the SFT checkpoint on val any more), and when the
+#: prior rows got the prior's proposals (prior_proposals 0.9; the pure-energy rows unchanged).
 DEMO_STAGE_HASHES = {
-    "test": "4ea8222066e31757",
-    "demo": "4ea27d5fe55d2ae7",
-    "benchmark": "9039c69797cdc3d3",
-    "demo-options": "06876d91e3b47fd4",
+    "test": "2f3610c72f4cedf2",
+    "demo": "6a1fe3071f6093cf",
+    "benchmark": "686829db8c06b950",
+    "demo-options": "f9618867b367bd65",
 }
 
 
@@ -307,7 +308,7 @@ def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monk
     """Every plan a preset builds: the prior weights are tried on val at the first horizon
     only, the SFT checkpoint is planned on test only (it chooses nothing), and every model
     plans test once pure and once with the chosen weight (the fake planner's SR ties, so the
-    smallest weight wins)."""
+    smallest weight wins), the prior rows with the prior's proposals."""
     from geoworld_cli.demo import PRESETS
 
     budget = PRESETS[case]
@@ -326,3 +327,7 @@ def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monk
     chosen = min(budget.prior_grid)
     assert sum(p.prior_weight == chosen for p in test) == n_models
     assert all(list(p.horizons) == list(budget.horizons) for p in test)
+    # the prior proposes samples in the prior rows only; the pure-energy rows are the paper's
+    assert budget.prior_proposals > 0
+    for p in cem:
+        assert p.prior_proposals == (budget.prior_proposals if p.prior_weight > 0 else 0.0)

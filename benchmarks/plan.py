@@ -10,6 +10,10 @@ Prints one JSON object:
     model step per distinct prefix, no sequence scored twice across iterations);
   - ``optimised_bfloat16``: the same with the search in bfloat16 autocast (its FLOP fraction
     is of the bfloat16 matmul number);
+  - ``optimised_prior_proposals``: the optimised planner with a step prior in the score
+    (weight 0.1) that also proposes 0.9 of the samples (``plan --prior-proposals``; a chain
+    fitted on random sequences), and ``proposals_cost_ratio``, its CPU time per episode over
+    the optimised planner's;
   - ``kv_cache_only``: batched and KV-cached, every sample rolled out;
   - ``reference``: the straightforward planner, one episode at a time, ``rollout_reference``
     recomputing the whole prefix at every step.
@@ -53,6 +57,7 @@ sys.path.insert(0, str(REPO))
 from geoworld_cli.models.config import ModelConfig  # noqa: E402
 from geoworld_cli.models.world_model import WorldModel  # noqa: E402
 from geoworld_cli.planning.cem import CategoricalCEMConfig, categorical_cem  # noqa: E402
+from geoworld_cli.planning.prior import TransitionPrior  # noqa: E402
 from geoworld_cli.planning.types import episode_seeds  # noqa: E402
 
 NUM_ACTIONS = 105
@@ -178,10 +183,16 @@ def count_flops(fn) -> float:
     return float(fc.get_total_flops())
 
 
-def plan_once(model, s1, goal, horizon, cfg, seeds, one_at_a_time: bool):
+def random_prior(seed: int = 2) -> TransitionPrior:
+    """A step chain fitted on 200 random sequences of 8 steps (for the proposal timing)."""
+    g = torch.Generator().manual_seed(seed)
+    return TransitionPrior.fit(torch.randint(NUM_ACTIONS, (200, 8), generator=g), NUM_ACTIONS)
+
+
+def plan_once(model, s1, goal, horizon, cfg, seeds, one_at_a_time: bool, **kw):
     """(actions (E, T), float32 energies (E,)) of CEM on all episodes, or one at a time."""
     if not one_at_a_time:
-        res = categorical_cem(model, s1, goal, horizon, NUM_ACTIONS, cfg, seeds)
+        res = categorical_cem(model, s1, goal, horizon, NUM_ACTIONS, cfg, seeds, **kw)
         return res.actions, res.energy
     results = [
         categorical_cem(
@@ -192,11 +203,12 @@ def plan_once(model, s1, goal, horizon, cfg, seeds, one_at_a_time: bool):
     return torch.cat([r.actions for r in results]), torch.cat([r.energy for r in results])
 
 
-def measure(model, horizon, episodes, cfg, one_at_a_time=False, flops=True) -> dict:
-    """Time one planner on ``episodes`` episodes; its FLOPs are counted on the first one."""
+def measure(model, horizon, episodes, cfg, one_at_a_time=False, flops=True, **kw) -> dict:
+    """Time one planner on ``episodes`` episodes; its FLOPs are counted on the first one.
+    ``kw``: more arguments of ``categorical_cem`` (e.g. a prior)."""
     s1, goal, seeds = problem(model, episodes)
     w0, c0 = time.perf_counter(), time.process_time()
-    res = plan_once(model, s1, goal, horizon, cfg, seeds, one_at_a_time)
+    res = plan_once(model, s1, goal, horizon, cfg, seeds, one_at_a_time, **kw)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     out = {
         "episodes": episodes,
@@ -209,7 +221,7 @@ def measure(model, horizon, episodes, cfg, one_at_a_time=False, flops=True) -> d
     }
     if flops:
         per_episode = count_flops(
-            lambda: plan_once(model, s1[:1], goal[:1], horizon, cfg, seeds[:1], one_at_a_time)
+            lambda: plan_once(model, s1[:1], goal[:1], horizon, cfg, seeds[:1], one_at_a_time, **kw)
         )
         out["flops_per_episode"] = per_episode
         out["flops_per_cpu_s"] = per_episode * episodes / cpu
@@ -243,6 +255,13 @@ def main() -> None:
     fast_bf16 = CategoricalCEMConfig(**paper, max_batch=args.max_batch, precision="bfloat16")
     flat = CategoricalCEMConfig(**paper, max_batch=args.max_batch, sharing="none")
     ref_cfg = CategoricalCEMConfig(**paper, max_batch=paper["samples"], sharing="none")
+    chain = random_prior()
+    proposals = {
+        "prior_cost": chain.cost,
+        "prior_weight": 0.1,
+        "proposal": chain.sample,
+        "proposal_fraction": 0.9,
+    }
     mm = matmul_flops()
     report: dict = {
         "machine": {
@@ -266,6 +285,7 @@ def main() -> None:
         entry = {
             "optimised": measure(model, h, args.episodes, fast),
             "optimised_bfloat16": measure(model, h, args.episodes, fast_bf16),
+            "optimised_prior_proposals": measure(model, h, args.episodes, fast, **proposals),
             "kv_cache_only": measure(model, h, args.episodes, flat),
             "reference": measure(
                 reference, h, args.reference_episodes, ref_cfg, one_at_a_time=True
@@ -289,6 +309,10 @@ def main() -> None:
             n: entry[n]["episodes_per_s"] / ref["episodes_per_s"] for n in names
         }
         entry["plans_equal_reference"] = float((opt_actions == ref_actions).all(1).float().mean())
+        entry["proposals_cost_ratio"] = (
+            entry["optimised"]["episodes_per_cpu_s"]
+            / entry["optimised_prior_proposals"]["episodes_per_cpu_s"]
+        )
         report["cem"][f"T{h}"] = entry
         print(f"T={h}: {json.dumps(entry['speedup_vs_reference'])}", file=sys.stderr)
 

@@ -33,8 +33,9 @@ def test_demo_test_preset_end_to_end_and_resume(tmp_path: Path):
     report = json.loads(Path(out["results_json"]).read_text())
     labels = {row["label"] for row in report["rows"]}
     # the demo trains with the paper objective; the prior rows use the weight chosen on val
+    # and let the prior propose CEM samples
     models = {f"{g} {c} (paper)" for g in ("GeoWorld", "Euclidean") for c in ("SFT", "SFT+GRL")}
-    models |= {"GeoWorld SFT+GRL (paper, prior)", "Euclidean SFT+GRL (paper, prior)"}
+    models |= {f"{g} SFT+GRL (paper, prior, proposals)" for g in ("GeoWorld", "Euclidean")}
     assert {"Random", "Retrieval", "Oracle (task)"} | models <= labels
     for png in out["plots"].values():
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -15,8 +15,9 @@ Clean protocol: the one tuned choice, the step-prior weight, is chosen on valida
 (the training videos sft/grl held out, ``plan --split val``) with the first seed's models of
 both geometries; the test episodes are planned once per model, after it. The prior rows also
 let the prior propose a share of CEM's samples (``PRIOR_PROPOSALS``, chosen on validation
-episodes once, docs/RESULTS.md); the pure-energy rows are the paper's planner, unchanged. Runs that differ only
-by seed are aggregated by ``evaluate`` (mean ± std, paired bootstrap hyperbolic − Euclidean).
+episodes once, docs/RESULTS.md); the pure-energy rows are the paper's planner, unchanged.
+Runs that differ only by seed are aggregated by ``evaluate`` (mean ± std, paired bootstrap
+hyperbolic − Euclidean).
 
 Every sub-stage is an ordinary stage with its own manifest record, so a rerun (after a kill,
 or with a changed option) redoes only what is not up to date. Presets fix the budgets: ``test``
@@ -126,6 +127,9 @@ class Budget:
     #: Splits on which the SFT checkpoint is planned (pure energy; the tables' SFT rows). No
     #: choice reads them, so the demo plans them on test only.
     sft_splits: tuple[str, ...] = ("test",)
+    #: Splits on which the SFT+GRL checkpoint is planned with pure energy (the val plans are
+    #: for reading only: the prior's weight is chosen on its own val plans).
+    grl_splits: tuple[str, ...] = ("val", "test")
     #: Candidate step-prior weights, chosen on val at the first horizon.
     prior_grid: tuple[float, ...] = PRIOR_GRID
     #: Share of CEM samples the prior proposes in the prior rows (0 = CEM's own samples only).
@@ -200,7 +204,8 @@ PRESETS: dict[str, Budget] = {
 }
 # ``make demo``: the benchmark's world, one seed, T = 3 and 4, half the training steps (SFT SR
 # at T=3 is flat from 400 steps on, docs/RESULTS.md "Scaling"), the SFT+GRL rows only and a
-# smaller CEM budget, sized for about 10 minutes on 2 idle cores.
+# smaller CEM budget and no pure-energy val plans (they choose nothing), sized for under 10
+# minutes on 2 idle cores.
 PRESETS["demo"] = dataclasses.replace(
     PRESETS["benchmark"],
     horizons=(3, 4),
@@ -211,6 +216,7 @@ PRESETS["demo"] = dataclasses.replace(
     iterations=4,
     seeds=1,
     sft_splits=(),
+    grl_splits=("test",),
     prior_grid=(0.1, 0.3),
 )
 
@@ -367,7 +373,8 @@ def run_demo(
             # Pure energy planning (the paper's method), both checkpoints, on val and test.
             for split in ("val", "test"):
                 for checkpoint in ("sft", "grl"):
-                    if checkpoint == "sft" and split not in budget.sft_splits:
+                    splits = budget.sft_splits if checkpoint == "sft" else budget.grl_splits
+                    if split not in splits:
                         continue
                     values = cem(seed, checkpoint, split, 0.0, horizons)
                     plan(run, f"plan cem {geometry} s{seed} {checkpoint} {split}", values)

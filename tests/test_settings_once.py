@@ -237,12 +237,13 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
 #: 13-argument positional budgets, to show the declared-once budgets built the same stages);
 #: re-pinned when the presets were resized to their measured times (demo: T = 3, 4, SFT 400 +
 #: GRL 200, CEM 128/16/4; no preset plans the SFT checkpoint on val any more), and when the
-#: prior rows got the prior's proposals (prior_proposals 0.9; the pure-energy rows unchanged).
+#: prior rows got the prior's proposals (prior_proposals 0.9; the pure-energy rows unchanged),
+#: and when the demo preset stopped planning pure-energy val episodes (they chose nothing).
 DEMO_STAGE_HASHES = {
     "test": "2f3610c72f4cedf2",
-    "demo": "6a1fe3071f6093cf",
+    "demo": "7efa513c7b0bb371",
     "benchmark": "686829db8c06b950",
-    "demo-options": "f9618867b367bd65",
+    "demo-options": "f09944090ed72cca",
 }
 
 
@@ -320,6 +321,8 @@ def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monk
         if p.prior_weight > 0 and p.split == "val":
             assert p.horizons == [budget.horizons[0]] and p.checkpoint == "grl"
         assert not (p.checkpoint == "sft" and p.split == "val")
+        if p.split == "val" and p.prior_weight == 0:  # pure-energy val plans: where asked only
+            assert "val" in budget.grl_splits
     n_models = 2 * budget.seeds
     test = [p for p in cem if p.split == "test"]
     assert sum(p.checkpoint == "grl" and p.prior_weight == 0 for p in test) == n_models

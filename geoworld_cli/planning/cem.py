@@ -53,6 +53,7 @@ from torch import Tensor
 from geoworld_cli.config import check
 from geoworld_cli.planning.config import check_cem_budget
 from geoworld_cli.planning.rollout import SequenceMemo, score_sequences
+from geoworld_cli.planning.sampling import Proposal, sample_categorical
 from geoworld_cli.planning.types import (
     Plans,
     RolloutModel,
@@ -114,25 +115,6 @@ class CEMResult:
     history: dict[str, Tensor] = field(default_factory=dict)
     evaluated: int = 0
     std: Tensor | None = None
-
-
-#: ``(n, T, generators, allowed (E, A) bool or None) -> (E, n, T) int64`` sequence sampler.
-Proposal = Callable[[int, int, Sequence[torch.Generator], Tensor | None], Tensor]
-
-
-def sample_categorical(probs: Tensor, n: int, gens: Sequence[torch.Generator]) -> Tensor:
-    """(E, T, A) probabilities -> (E, n, T) int64 draws, episode e drawn with ``gens[e]``.
-
-    Inverse-CDF sampling with u in (0, total]: an action of probability 0 is never drawn.
-    """
-    e, t, _ = probs.shape
-    u = torch.empty(e, t, n, dtype=probs.dtype)
-    for i, g in enumerate(gens):
-        u[i] = 1.0 - torch.rand(t, n, generator=g, dtype=probs.dtype)  # (0, 1]
-    cdf = probs.cumsum(-1)
-    u = u * cdf[..., -1:]
-    idx = torch.searchsorted(cdf.contiguous(), u.contiguous())
-    return idx.clamp_(max=probs.shape[-1] - 1).transpose(1, 2).contiguous()
 
 
 @torch.no_grad()

@@ -30,6 +30,7 @@ from torch import Tensor
 
 from geoworld_cli.config import check
 from geoworld_cli.errors import DataError
+from geoworld_cli.planning.sampling import sample_categorical
 
 StartMode = Literal["window", "video"]
 START_MODES = ("window", "video")
@@ -168,17 +169,11 @@ class TransitionPrior:
 
 
 def _draw(weights: Tensor, maskf: Tensor, gens: Sequence[torch.Generator]) -> Tensor:
-    """(E, n, A) float64 unnormalised weights -> (E, n) int64 inverse-CDF draws, row e with
-    ``gens[e]``; a row of zero total draws uniformly over the (E, A) mask ``maskf``."""
+    """(E, n, A) float64 unnormalised weights -> (E, n) int64 draws, one per row, episode e
+    with ``gens[e]``; a row of zero total draws uniformly over the (E, A) mask ``maskf``."""
     total = weights.sum(-1, keepdim=True)
     weights = torch.where(total > 0, weights, maskf[:, None, :].expand_as(weights))
-    cdf = weights.cumsum(-1)
-    u = torch.empty(weights.shape[:2], dtype=torch.float64)
-    for i, g in enumerate(gens):
-        u[i] = 1.0 - torch.rand(weights.shape[1], generator=g, dtype=torch.float64)  # (0, 1]
-    u = u * cdf[..., -1]
-    idx = torch.searchsorted(cdf.contiguous(), u[..., None].contiguous())[..., 0]
-    return idx.clamp_(max=weights.shape[-1] - 1)
+    return sample_categorical(weights, 1, gens)[:, 0]  # the n rows as positions, 1 draw each
 
 
 def _normalise(counts: Tensor) -> Tensor:

@@ -22,8 +22,8 @@ hyperbolic − Euclidean).
 Every sub-stage is an ordinary stage with its own manifest record, so a rerun (after a kill,
 or with a changed option) redoes only what is not up to date. Presets fix the budgets: ``test``
 (about 2 minutes on 2 CPU cores), ``demo`` (about 10 minutes) and ``benchmark`` (the full
-numbers of docs/RESULTS.md: T = 3..6, 3 training seeds per geometry, SFT 800 + GRL 500 steps,
-CEM 200 / 25 / 5; its measured time is in docs/RESULTS.md).
+numbers of docs/RESULTS.md: T = 3..6, 3 training seeds per geometry, SFT 400 + GRL 300 steps,
+CEM 200 / 25 / 5, under an hour on 2 cores; its measured time is in docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -67,8 +67,8 @@ class DemoConfig:
         "demo",
         "Budget of every stage: 'test' (about 2 min on 2 CPU cores), 'demo' (about 10 min, "
         "T=3 and 4, one seed; the default, unless the recipe's [demo] table names one) or "
-        "'benchmark' (the full numbers of docs/RESULTS.md: T=3..6, 3 seeds, longer training "
-        "and a larger CEM budget).",
+        "'benchmark' (the full numbers of docs/RESULTS.md: T=3..6, 3 seeds, longer GRL, a "
+        "larger CEM budget and pure energy with the prior's proposals; under an hour).",
     )
     encoder: str | None = setting(
         None,
@@ -76,7 +76,10 @@ class DemoConfig:
         "pixels), 'pixels', 'efficientnet-lite0' (default: the preset's, pixels).",
     )
     horizons: list[int] | None = setting(
-        None, "Plan length T; repeat for several (default: preset's).", flags=("--horizon",)
+        None,
+        "Plan length T; repeat for several (default: preset's). Given, every row plans every "
+        "T (the benchmark's pure-energy rows plan T=3, 4 otherwise).",
+        flags=("--horizon",),
     )
     seed: int = setting(0, "Seed of every stage (training seeds: seed, seed+1, ...).")
     seeds: int | None = setting(None, "Training seeds per geometry (default: preset's).")
@@ -134,6 +137,14 @@ class Budget:
     prior_grid: tuple[float, ...] = PRIOR_GRID
     #: Share of CEM samples the prior proposes in the prior rows (0 = CEM's own samples only).
     prior_proposals: float = PRIOR_PROPOSALS
+    #: Horizons of the pure-energy test rows (empty: every horizon). At T >= 5 terminal energy
+    #: cannot tell apart the orders that reach the same goal (docs/RESULTS.md, Diagnosis item
+    #: 1), so the benchmark plans them at T = 3, 4 only; the prior rows cover every horizon.
+    #: ``geoworld demo --horizons`` sets every row's horizons.
+    energy_horizons: tuple[int, ...] = ()
+    #: Also plan pure terminal energy searched with the prior's proposals (prior weight 0,
+    #: ``prior_proposals`` of the samples proposed): the score is the model's energy alone.
+    energy_proposals: bool = False
 
     def with_options(self, cfg: DemoConfig) -> Budget:
         """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
@@ -141,7 +152,12 @@ class Budget:
         given = {k: getattr(cfg, k) for k in (*keys, "iterations", "seeds") if getattr(cfg, k)}
         if cfg.horizons:
             given["horizons"] = tuple(cfg.horizons)
+            given["energy_horizons"] = ()
         return dataclasses.replace(self, **given)
+
+    def pure_horizons(self) -> list[int]:
+        """Horizons of the pure-energy rows: ``energy_horizons`` within ``horizons``."""
+        return [h for h in self.horizons if not self.energy_horizons or h in self.energy_horizons]
 
     def tables(self) -> dict[str, dict[str, Any]]:
         """The recipe tables of the stages this budget sets (what pipelines/demo.toml says for
@@ -182,16 +198,19 @@ PRESETS: dict[str, Budget] = {
     # 100 videos per task: the model's test accuracy is data-bound (58 % → 89 % one-step action
     # accuracy after GRL going from 30 to 100 videos per task); a smaller test fraction keeps
     # the number of test episodes (and so the CEM time) about the same.
-    # The full numbers (docs/RESULTS.md): T = 3..6, 3 seeds, SFT and SFT+GRL rows. Measured on
-    # 2 idle cores: synth + extract + baselines 2.5 min; per model SFT 800 steps 2.2 min, GRL
-    # 500 steps 1.5 min, one CEM plan set over T = 3..6 3.3 min (test) / 1.8 min (val).
+    # The full numbers (docs/RESULTS.md): T = 3..6, 3 seeds, SFT+GRL rows: pure energy (the
+    # paper's planner) and pure energy searched with the prior's proposals at T = 3, 4, the
+    # prior in score and proposals at T = 3..6. Sized for under an hour on 2 idle cores (SFT
+    # SR at T=3 is flat from 400 steps on, docs/RESULTS.md "Scaling"; the SFT 800 + GRL 500
+    # table with SFT rows, 95 min, stays in docs/RESULTS.md). Per model: SFT 400 steps ~1.2
+    # min, GRL 300 ~1 min, a CEM test set ~1.5 min at T = 3, 4 and ~3.3 min at T = 3..6.
     "benchmark": Budget(
         synth_preset="demo",
         encoder="pixels",
         horizons=(3, 4, 5, 6),
         model_preset="tiny",
-        sft_steps=800,
-        grl_steps=500,
+        sft_steps=400,
+        grl_steps=300,
         batch_size=64,
         samples=200,
         elites=25,
@@ -200,23 +219,24 @@ PRESETS: dict[str, Budget] = {
         delta_size=400,
         synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
         seeds=3,
+        sft_splits=(),
+        grl_splits=("test",),
+        energy_horizons=(3, 4),
+        energy_proposals=True,
     ),
 }
-# ``make demo``: the benchmark's world, one seed, T = 3 and 4, half the training steps (SFT SR
-# at T=3 is flat from 400 steps on, docs/RESULTS.md "Scaling"), the SFT+GRL rows only and a
-# smaller CEM budget and no pure-energy val plans (they choose nothing), sized for under 10
-# minutes on 2 idle cores.
+# ``make demo``: the benchmark's world, one seed, T = 3 and 4, fewer GRL steps, a smaller CEM
+# budget and no pure-energy rows with proposals, sized for under 10 minutes on 2 idle cores.
 PRESETS["demo"] = dataclasses.replace(
     PRESETS["benchmark"],
     horizons=(3, 4),
-    sft_steps=400,
     grl_steps=200,
     samples=128,
     elites=16,
     iterations=4,
     seeds=1,
-    sft_splits=(),
-    grl_splits=("test",),
+    energy_horizons=(),
+    energy_proposals=False,
     prior_grid=(0.1, 0.3),
 )
 
@@ -320,7 +340,10 @@ def run_demo(
             skipped_of=lambda r: all(s.skipped for s in r.sets),
         )
 
-    def cem(seed: int, checkpoint: str, split: str, prior_weight: float, hs: list[int], tag=""):
+    def cem(seed, checkpoint, split, prior_weight, hs, tag="", proposals=None) -> dict[str, Any]:
+        """A CEM plan's options; the prior proposes samples in the prior rows unless told."""
+        if proposals is None:
+            proposals = budget.prior_proposals if prior_weight > 0 else 0.0
         return {
             "tag": tag,
             "method": "cem",
@@ -330,7 +353,7 @@ def run_demo(
             "seed": seed,
             "split": split,
             "prior_weight": prior_weight,
-            "prior_proposals": budget.prior_proposals if prior_weight > 0 else 0.0,
+            "prior_proposals": proposals,
         }
 
     def body(ctx):
@@ -376,8 +399,12 @@ def run_demo(
                     splits = budget.sft_splits if checkpoint == "sft" else budget.grl_splits
                     if split not in splits:
                         continue
-                    values = cem(seed, checkpoint, split, 0.0, horizons)
+                    values = cem(seed, checkpoint, split, 0.0, budget.pure_horizons())
                     plan(run, f"plan cem {geometry} s{seed} {checkpoint} {split}", values)
+            if budget.energy_proposals:
+                hs = budget.pure_horizons()
+                values = cem(seed, "grl", "test", 0.0, hs, proposals=budget.prior_proposals)
+                plan(run, f"plan cem {geometry} s{seed} grl test proposals", values)
         # The step prior's weight: chosen on val with the first seed's GRL models at the first
         # horizon, then every model plans the test episodes with it.
         selection = {"split": "val", "horizon": horizons[0], "seed": seeds[0], "sr": {}}

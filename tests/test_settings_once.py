@@ -238,11 +238,13 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
 #: re-pinned when the presets were resized to their measured times (demo: T = 3, 4, SFT 400 +
 #: GRL 200, CEM 128/16/4; no preset plans the SFT checkpoint on val any more), and when the
 #: prior rows got the prior's proposals (prior_proposals 0.9; the pure-energy rows unchanged),
-#: and when the demo preset stopped planning pure-energy val episodes (they chose nothing).
+#: and when the demo preset stopped planning pure-energy val episodes (they chose nothing), and
+#: when the benchmark was sized for under an hour (SFT 400 + GRL 300, no SFT or val pure rows,
+#: pure energy at T = 3, 4 with and without the prior's proposals).
 DEMO_STAGE_HASHES = {
     "test": "2f3610c72f4cedf2",
     "demo": "7efa513c7b0bb371",
-    "benchmark": "686829db8c06b950",
+    "benchmark": "731e1cb9647ec415",
     "demo-options": "f09944090ed72cca",
 }
 
@@ -325,12 +327,22 @@ def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monk
             assert "val" in budget.grl_splits
     n_models = 2 * budget.seeds
     test = [p for p in cem if p.split == "test"]
-    assert sum(p.checkpoint == "grl" and p.prior_weight == 0 for p in test) == n_models
+    pure = [p for p in test if p.prior_weight == 0 and p.prior_proposals == 0]
+    searched = [p for p in test if p.prior_weight == 0 and p.prior_proposals > 0]
+    assert sum(p.checkpoint == "grl" for p in pure) == n_models
     assert sum(p.checkpoint == "sft" for p in test) == n_models * ("test" in budget.sft_splits)
+    assert len(searched) == n_models * budget.energy_proposals
     chosen = min(budget.prior_grid)
     assert sum(p.prior_weight == chosen for p in test) == n_models
-    assert all(list(p.horizons) == list(budget.horizons) for p in test)
-    # the prior proposes samples in the prior rows only; the pure-energy rows are the paper's
+    # the prior rows plan every horizon; the pure-energy ones those the preset names
+    for p in test:
+        want = budget.horizons if p.prior_weight > 0 else budget.pure_horizons()
+        assert list(p.horizons) == list(want)
+    # the prior proposes samples in the prior rows (and, where the preset asks, in the pure
+    # energy rows that say so); the other pure-energy rows are the paper's planner
     assert budget.prior_proposals > 0
     for p in cem:
-        assert p.prior_proposals == (budget.prior_proposals if p.prior_weight > 0 else 0.0)
+        if p.prior_weight > 0 or p in searched:
+            assert p.prior_proposals == budget.prior_proposals and p.checkpoint == "grl"
+        else:
+            assert p.prior_proposals == 0.0

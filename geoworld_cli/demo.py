@@ -200,10 +200,10 @@ PRESETS: dict[str, Budget] = {
     # the number of test episodes (and so the CEM time) about the same.
     # The full numbers (docs/RESULTS.md): T = 3..6, 3 seeds, SFT+GRL rows: pure energy (the
     # paper's planner) and pure energy searched with the prior's proposals at T = 3, 4, the
-    # prior in score and proposals at T = 3..6. Sized for under an hour on 2 idle cores (SFT
-    # SR at T=3 is flat from 400 steps on, docs/RESULTS.md "Scaling"; the SFT 800 + GRL 500
-    # table with SFT rows, 95 min, stays in docs/RESULTS.md). Per model: SFT 400 steps ~1.2
-    # min, GRL 300 ~1 min, a CEM test set ~1.5 min at T = 3, 4 and ~3.3 min at T = 3..6.
+    # prior in score and proposals at T = 3..6. Measured 52 min on 2 idle cores: per model SFT
+    # 400 steps 1.0-1.3 min, GRL 300 0.8-1.5 min, a CEM test set 1.2-1.4 min at T = 3, 4 and
+    # 2.9-3.4 min at T = 3..6. SFT 800 + GRL 500 plans up to 4 SR points better
+    # (docs/RESULTS.md, "Training length") but would take over an hour by these stage times.
     "benchmark": Budget(
         synth_preset="demo",
         encoder="pixels",

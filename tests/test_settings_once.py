@@ -346,3 +346,15 @@ def test_demo_chooses_on_val_and_plans_test_with_the_choice(case, tmp_path, monk
             assert p.prior_proposals == budget.prior_proposals and p.checkpoint == "grl"
         else:
             assert p.prior_proposals == 0.0
+
+
+def test_benchmark_pure_energy_rows_plan_their_horizons_unless_told():
+    """The benchmark's pure-energy rows plan T = 3, 4 (terminal energy cannot order what it
+    cannot tell apart at T >= 5) while its prior rows plan every T; ``--horizon`` sets them all."""
+    from geoworld_cli.demo import PRESETS, DemoConfig
+
+    budget = PRESETS["benchmark"]
+    assert budget.horizons == (3, 4, 5, 6) and budget.pure_horizons() == [3, 4]
+    assert PRESETS["demo"].pure_horizons() == list(PRESETS["demo"].horizons)
+    told = budget.with_options(DemoConfig(preset="benchmark", horizons=[4, 6]))
+    assert told.horizons == (4, 6) and told.pure_horizons() == [4, 6]

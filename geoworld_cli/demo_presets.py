@@ -62,8 +62,9 @@ class Budget:
 
     def with_options(self, cfg: DemoConfig) -> Budget:
         """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
-        keys = ("encoder", "model_preset", "sft_steps", "grl_steps", "samples", "elites")
-        given = {k: getattr(cfg, k) for k in (*keys, "iterations", "seeds") if getattr(cfg, k)}
+        keys = ("encoder", "model_preset", "sft_steps", "grl_steps")
+        keys += ("samples", "elites", "iterations", "seeds")
+        given = {k: getattr(cfg, k) for k in keys if getattr(cfg, k)}
         if cfg.horizons:
             given["horizons"] = tuple(cfg.horizons)
             given["energy_horizons"] = ()

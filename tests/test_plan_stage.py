@@ -57,7 +57,7 @@ SCRIPTS = {
 
 
 def encode_state(state, proj: np.ndarray) -> np.ndarray:
-    slots, hand = state
+    slots, hand, _marks = state
     onehot = []
     for k, c, f, r in slots:
         onehot += [k == i for i in range(6)] + [c == i for i in range(7)] + [f, r]

@@ -23,6 +23,7 @@ from geoworld_cli.world.world import (
     grid_neighbours,
     initial_state,
     slot_grid,
+    state_from_json,
 )
 from geoworld_cli.world.writer import states_document
 
@@ -62,7 +63,7 @@ def test_apply_effect_hand_computed_cases():
     s0 = initial_state([(0, 0, 0, 0), (2, 3, 0, 0)] + [(0, 0, 0, 0)] * 4)
     # place on an empty slot; the hand moves there
     s1 = apply_effect(Effect("place", 0, shape=1), s0, reach)
-    assert s1 == (((1, 0, 0, 0), (2, 3, 0, 0)) + ((0, 0, 0, 0),) * 4, 0)
+    assert s1 == (((1, 0, 0, 0), (2, 3, 0, 0)) + ((0, 0, 0, 0),) * 4, 0, ())
     assert apply_effect(Effect("place", 1, shape=1), s0, reach) is None  # slot 1 is taken
     # paint: not to the same colour; fill: only once; lift/lower toggle
     assert apply_effect(Effect("paint", 1, colour=3), s0, reach) is None
@@ -112,7 +113,7 @@ def test_every_grammar_expansion_applies_from_its_initial_state(demo_plan):
                 "unordered": list(itertools.permutations(acts)),
             }[n["type"]]
             alternatives.append(alt)
-        start = (tuple(tuple(s) for s in task["initial_state"]["slots"]), REST)
+        start = state_from_json(task["initial_state"])
         count = 0
         for parts in itertools.product(*alternatives):
             seq = [a for p in parts for a in p]

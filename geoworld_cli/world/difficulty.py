@@ -13,8 +13,8 @@ last. Three measurements:
   the start and goal;
 - **state retrieval**: the best case of a retrieval baseline: it sees the true states (perfect
   features) and returns the actions of the training episode whose (start, goal) is nearest in
-  Hamming distance over all slot attributes and the hand (ties: the most frequent sequence, then the
-  smallest).
+  Hamming distance over all slot attributes, the hand and the order marks (ties: the most
+  frequent sequence, then the smallest).
 
 A dataset is hard in the intended way when state retrieval stays well below the oracle: the
 start and goal frames do not reveal the intermediate steps, the transition function does.
@@ -96,9 +96,10 @@ def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _vector(ep: StateEpisode) -> np.ndarray:
-    """Start and goal as one vector: every slot attribute and the hand's slot."""
+    """Start and goal as one vector: every slot attribute, the hand's slot and the marks."""
     values = [x for s in (ep.start, ep.goal) for slot in s[0] for x in slot]
     values += [ep.start[1], ep.goal[1]]
+    values += [x for s in (ep.start, ep.goal) for mark in s[2] for x in mark]
     return np.array(values, dtype=np.int16)
 
 

@@ -6,13 +6,14 @@ Coordinates are pixels of the frame; every primitive only touches its bounding b
 
 from __future__ import annotations
 
+import colorsys
 import math
 
 import numpy as np
 
 from geoworld_cli.world.scene import Geometry, Look
 from geoworld_cli.world.timeline import Span
-from geoworld_cli.world.world import COVERED, EMPTY, is_shape
+from geoworld_cli.world.world import COVERED, EMPTY, OPS, is_shape
 
 HOLLOW_TINT = 0.3  # how much of its colour an outline shape shows inside
 
@@ -197,3 +198,43 @@ def draw_step(img, geo: Geometry, look: Look, span: Span, p: float, offset) -> N
             draw_object(img, post[0], cx, cy, r, pal[post[1]], float(post[2]), scale=2 * q - 1)
     else:
         raise ValueError(f"unknown op {e.op!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The order-mark board (order-visible worlds): one cell per mark along the top of the frame.
+
+
+def _hues(n: int, offset: float, value: float) -> np.ndarray:
+    """(n, 3) saturated colours of evenly spaced hues (HSV, saturation 0.9)."""
+    rgb = [colorsys.hsv_to_rgb((i / n + offset) % 1.0, 0.9, value) for i in range(n)]
+    return np.array(rgb, dtype=np.float32)
+
+
+#: Upper half of a mark: the operation (index in ``world.OPS``); lower half: the slot.
+MARK_OP_COLOURS = _hues(len(OPS), 0.0, 1.0)
+MARK_SLOT_COLOURS = _hues(9, 1.0 / 18.0, 0.75)
+MARK_EMPTY = np.array((0.18, 0.18, 0.2), np.float32)
+#: The board's band of the frame (fractions of the size; the slots start at 0.14).
+BOARD_TOP, BOARD_BOTTOM, BOARD_LEFT, BOARD_RIGHT = 0.015, 0.125, 0.05, 0.95
+
+
+def draw_marks(img: np.ndarray, marks, size: int, offset) -> None:
+    """Draw the board of ``marks`` ((op, slot) pairs, oldest left; (-1, -1) = unmarked)."""
+    if not marks:
+        return
+    ox, oy = offset
+    h, w = img.shape[:2]
+    width = (BOARD_RIGHT - BOARD_LEFT) * size / len(marks)
+    gap = max(1.0, 0.12 * width)
+    y0, y1 = BOARD_TOP * size - oy, BOARD_BOTTOM * size - oy
+    ym = 0.5 * (y0 + y1)
+    for j, (op, slot) in enumerate(marks):
+        x0 = BOARD_LEFT * size + j * width + 0.5 * gap - ox
+        x1 = x0 + width - gap
+        xa, xb = max(int(round(x0)), 0), min(int(round(x1)), w)
+        top = (max(int(round(y0)), 0), min(int(round(ym)), h))
+        bottom = (max(int(round(ym)), 0), min(int(round(y1)), h))
+        upper = MARK_EMPTY if op < 0 else MARK_OP_COLOURS[op]
+        lower = MARK_EMPTY if slot < 0 else MARK_SLOT_COLOURS[slot]
+        img[top[0] : top[1], xa:xb] = upper
+        img[bottom[0] : bottom[1], xa:xb] = lower

@@ -30,9 +30,9 @@ import numpy as np
 
 from geoworld_cli import __version__
 from geoworld_cli.errors import ConfigError, RunBusyError
-from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+from geoworld_cli.run.fingerprint import config_hash, path_fingerprint
 from geoworld_cli.world.encode import write_mp4
-from geoworld_cli.world.presets import DIFFICULTIES, NON_CONTENT_KEYS, SynthConfig
+from geoworld_cli.world.presets import DIFFICULTIES, SynthConfig, content_values
 from geoworld_cli.world.render import render_video
 from geoworld_cli.world.scene import make_geometry, make_look
 from geoworld_cli.world.workers import ParentWatch
@@ -101,7 +101,7 @@ class SynthResult:
 
 def content_hash(cfg: SynthConfig) -> str:
     """Hash of everything that changes the dataset's bytes (not ``out`` or ``workers``)."""
-    values = {k: v for k, v in to_jsonable(cfg).items() if k not in NON_CONTENT_KEYS}
+    values = content_values(cfg)
     if cfg.from_annotations is not None:
         source = Path(cfg.from_annotations).resolve()
         values["from_annotations"] = str(source)
@@ -210,13 +210,18 @@ def _read_manifest(out: Path) -> dict | None:
     return doc if isinstance(doc, dict) and doc.get("format") == MANIFEST_FORMAT else None
 
 
-def render_job(job: RenderJob) -> tuple[str, int, int]:
-    """Render and encode one video; return (video id, frames, bytes). Runs in workers too."""
+def render_frames(job: RenderJob) -> np.ndarray:
+    """The frames of one video, (n_frames, size, size, 3) uint8; deterministic per job seed."""
     params = DIFFICULTIES[job.difficulty]
     rng = np.random.default_rng(np.random.SeedSequence(list(job.seed)))
     geo = make_geometry(job.n_slots, job.size, params.jitter)
     look = make_look(geo, params, rng)
-    frames = render_video(job.timeline, geo, look, params, job.fps, rng)
+    return render_video(job.timeline, geo, look, params, job.fps, rng)
+
+
+def render_job(job: RenderJob) -> tuple[str, int, int]:
+    """Render and encode one video; return (video id, frames, bytes). Runs in workers too."""
+    frames = render_frames(job)
     size = write_mp4(job.path, frames, job.fps, job.crf)
     return job.video_id, int(frames.shape[0]), size
 
@@ -294,7 +299,7 @@ def _run_locked(
     manifest = {
         "format": MANIFEST_FORMAT,
         "config_hash": chash,
-        "config": {k: v for k, v in to_jsonable(cfg).items() if k not in NON_CONTENT_KEYS},
+        "config": content_values(cfg),
         "kind": plan.kind,
         "layout": plan.layout,
         "videos": len(plan.jobs),

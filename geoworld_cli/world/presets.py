@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 from geoworld_cli.config import build_config, check, check_between, check_seed, setting
 from geoworld_cli.errors import ConfigError
+from geoworld_cli.world.world import MAX_ORDER_MARKS
 
 Layout = Literal["crosstask", "coin"]
 PresetName = Literal["test", "demo", "benchmark"]
@@ -57,6 +58,9 @@ DifficultyName = Literal["easy", "medium", "hard"]
 
 #: Keys that do not change the dataset (left out of its config hash).
 NON_CONTENT_KEYS = ("out", "workers")
+#: Keys added since datasets were first hashed, with the value that leaves a dataset as it was
+#: (left out of its hash and of world.json at that value, so older folders stay up to date).
+NEUTRAL_KEYS = {"order_marks": 0}
 #: Frame sizes whose videos decord 0.6 opens but cannot batch-decode (``get_batch`` fails with
 #: "DECORDArrayCopyFromTo: The size must exactly match"); measured over every even size 16..256.
 DECORD_BAD_SIZES = (16, 24, 48, 72)
@@ -148,6 +152,13 @@ class SynthConfig:
         "With --from-annotations: multiply every time by this (a 3-minute video becomes "
         "18 s at 0.1).",
     )
+    order_marks: int = setting(
+        0,
+        "Order-visible world: the last K steps each leave a mark (which operation, on which "
+        "slot) on a board along the top of the frame, so a goal frame shows the order of its "
+        "last K steps. 0 (default) = today's world, where steps on different slots commute "
+        "and the goal hides their order; K >= T makes the order of a T-step episode visible.",
+    )
     max_videos: int | None = setting(
         None,
         "With --from-annotations: render only this many videos, round-robin over tasks (train "
@@ -183,6 +194,12 @@ class SynthConfig:
         check(0 <= self.crf <= 51, "crf", self.crf, "an x264 CRF in 0..51")
         check(0 <= self.workers <= 64, "workers", self.workers, "0 (one per CPU) .. 64")
         check(0 < self.time_scale <= 10, "time_scale", self.time_scale, "in (0, 10]")
+        check(
+            isinstance(self.order_marks, int) and 0 <= self.order_marks <= MAX_ORDER_MARKS,
+            "order_marks",
+            self.order_marks,
+            f"an integer in 0..{MAX_ORDER_MARKS} (0 = no order marks)",
+        )
         check(
             self.max_videos is None or self.max_videos >= 1,
             "max_videos",
@@ -230,6 +247,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "gap_seconds": (0.25, 0.75),
     },
 }
+
+
+def content_values(cfg: SynthConfig) -> dict[str, Any]:
+    """The JSON values of ``cfg`` that define the dataset's content: every option but
+    :data:`NON_CONTENT_KEYS`, and the :data:`NEUTRAL_KEYS` only where they are not neutral."""
+    from geoworld_cli.run.fingerprint import to_jsonable
+
+    values = {k: v for k, v in to_jsonable(cfg).items() if k not in NON_CONTENT_KEYS}
+    for key, neutral in NEUTRAL_KEYS.items():
+        if values.get(key) == neutral:
+            values.pop(key)
+    return values
 
 
 def make_config(

@@ -18,7 +18,7 @@ from geoworld_cli.errors import ConfigError
 from geoworld_cli.run.fingerprint import to_jsonable
 from geoworld_cli.world.catalog import Catalog, build_catalog
 from geoworld_cli.world.grammar import TaskGrammar
-from geoworld_cli.world.presets import SynthConfig
+from geoworld_cli.world.presets import SynthConfig, content_values
 from geoworld_cli.world.tasks import generate_tasks, vary_initial
 from geoworld_cli.world.templates import TEMPLATES
 from geoworld_cli.world.timeline import Span, Timeline, schedule
@@ -33,6 +33,7 @@ from geoworld_cli.world.world import (
     grid_neighbours,
     slot_grid,
     state_to_json,
+    with_marks,
 )
 from geoworld_cli.world.writer import (
     DatasetPlan,
@@ -202,6 +203,7 @@ def plan_procedural(cfg: SynthConfig) -> DatasetPlan:
                 if params.initial_variation
                 else g.initial
             )
+            initial = with_marks(initial, cfg.order_marks)
             frames, n_frames = schedule(len(seq), cfg.fps, cfg.step_seconds, cfg.gap_seconds, rng)
             states = [initial]
             spans = []
@@ -272,7 +274,7 @@ def _world_document(
                 "family_name": g.family_name,
                 "actions": t.step_actions,
                 "step_names": t.step_names,
-                "initial_state": state_to_json(g.initial),
+                "initial_state": state_to_json(with_marks(g.initial, cfg.order_marks)),
                 "initial_variation": cfg.difficulty_params.initial_variation,
                 "shared_prefix_macros": g.prefix,
                 "num_expansions": g.num_sequences(),
@@ -318,7 +320,7 @@ def _world_document(
                 "video_render": [cfg.seed, RENDER_STREAM, "<task index>", "<video index>"],
                 "split": [cfg.seed, SPLIT_STREAM, "<task index>"],
             },
-            "config": {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers")},
+            "config": content_values(cfg),
             "difficulty": to_jsonable(cfg.difficulty_params),
         },
     }

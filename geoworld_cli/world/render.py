@@ -12,6 +12,9 @@ What is drawn (scene coordinates; the camera shakes over a larger background):
 - step motion: place grows the object, paint sweeps the new colour across it, fill rises from
   the bottom, lift/lower slide it, move carries it along an arc, remove shrinks it, cover
   drops a lid onto it; a hand travels to the slot of each step and works there;
+- the order-mark board (``--order-marks K``): K cells along the top of the frame, the last K
+  steps' operation (upper half) and slot (lower half) in order, each appearing halfway
+  through its step;
 - nuisance: per-video palette and lighting shifts, camera jitter, distractors (small moving
   objects), an occluding band that sweeps across (partial occlusion).
 """
@@ -22,7 +25,7 @@ import math
 
 import numpy as np
 
-from geoworld_cli.world.draw import draw_disc, draw_slot, draw_step
+from geoworld_cli.world.draw import draw_disc, draw_marks, draw_slot, draw_step
 from geoworld_cli.world.presets import DifficultyParams
 from geoworld_cli.world.scene import Geometry, Look
 from geoworld_cli.world.timeline import Timeline
@@ -143,6 +146,9 @@ def render_video(
         if active is not None:  # drawn last: a moving object or a falling lid is on top
             p = (f - active.start) / max(1, active.end - active.start - 1)
             draw_step(img, geo, look, active, p, (dx, dy))
+        # the step's order mark appears halfway through it
+        marks = active.post[2] if active is not None and p >= 0.5 else state[2]
+        draw_marks(img, marks, size, (dx, dy))
         for j in range(len(d_rad)):
             x, y = d_pos[j, f]
             draw_disc(img, x - dx, y - dy, float(d_rad[j]), d_col[j])

@@ -26,7 +26,7 @@ from geoworld_cli import __version__
 from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.types import ProcedureDataset, Segment
 from geoworld_cli.errors import ConfigError, DataError
-from geoworld_cli.world.presets import SynthConfig
+from geoworld_cli.world.presets import SynthConfig, content_values
 from geoworld_cli.world.procedural import (
     EFFECTS,
     PRECONDITIONS,
@@ -102,13 +102,14 @@ def assign_glyphs(
     ]
 
 
-def task_scene(task_index: int, n_slots: int, seed: int) -> State:
-    """The task's opening scene: two grey glyphs in two slots (a task signature)."""
+def task_scene(task_index: int, n_slots: int, seed: int, marks: int = 0) -> State:
+    """The task's opening scene: two grey glyphs in two slots (a task signature), and an
+    empty board of ``marks`` order marks."""
     rng = rng_for(seed, SCENE_STREAM, task_index)
     slots = [EMPTY_SLOT] * n_slots
     for s in rng.choice(n_slots, size=min(2, n_slots), replace=False):
         slots[int(s)] = (int(rng.integers(1, len(SHAPES) + 1)), 0, int(rng.integers(0, 2)), 0)
-    return initial_state(slots)
+    return initial_state(slots, marks)
 
 
 def render_spans(
@@ -153,7 +154,9 @@ def plan_stand_in(cfg: SynthConfig) -> DatasetPlan:
     num_actions = len(ds.vocabulary)
     effects = assign_glyphs(num_actions, actions_of, cfg.slots, cfg.seed)
     task_ids = list(ds.tasks)
-    scene = {tid: task_scene(i, cfg.slots, cfg.seed) for i, tid in enumerate(task_ids)}
+    scene = {
+        tid: task_scene(i, cfg.slots, cfg.seed, cfg.order_marks) for i, tid in enumerate(task_ids)
+    }
     scale, fps = cfg.time_scale, cfg.fps
     out_videos = Path(cfg.out) / "videos"  # type: ignore[arg-type]
 
@@ -274,7 +277,7 @@ def _world_document(
         "generator": {
             "package_version": __version__,
             "seed": cfg.seed,
-            "config": {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers")},
+            "config": content_values(cfg),
             "difficulty": to_jsonable(cfg.difficulty_params),
         },
     }

@@ -146,7 +146,7 @@ def vary_initial(
     variant is kept only if ``sequence`` still applies (rejection sampling; after ``tries``
     failures the canonical slot stays), so the result is always valid.
     """
-    slots, hand = task.initial
+    slots, hand, marks = task.initial
     state = list(slots)
     for i, (kind, *_rest) in enumerate(slots):
         if not is_shape(kind) and not (kind == EMPTY and rng.random() < clutter):
@@ -158,11 +158,11 @@ def vary_initial(
                 int(rng.integers(0, 2)),
                 int(rng.integers(0, 2)),
             )
-            trial = (tuple(state[:i] + [cand] + state[i + 1 :]), hand)
+            trial = (tuple(state[:i] + [cand] + state[i + 1 :]), hand, marks)
             if _applies(trial, sequence, catalog):
                 state[i] = cand
                 break
-    return tuple(state), hand
+    return tuple(state), hand, marks
 
 
 def _applies(state: State, sequence: Sequence[int], catalog: Catalog) -> bool:

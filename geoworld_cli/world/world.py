@@ -1,15 +1,24 @@
 """The true transition function of a synthetic dataset, for oracle planners and tests.
 
-A scene is a row-major grid of object **slots** and a **hand**. The true state is the pair
-``(slots, hand)`` (hashable, so states key dicts and sets): ``slots`` has one
-``(kind, colour, fill, raised)`` tuple per slot, ``hand`` is the slot the hand last worked on
-(-1: at rest, before the first step):
+A scene is a row-major grid of object **slots**, a **hand** and, in an order-visible world, a
+board of **order marks**. The true state is the triple ``(slots, hand, marks)`` (hashable, so
+states key dicts and sets): ``slots`` has one ``(kind, colour, fill, raised)`` tuple per slot,
+``hand`` is the slot the hand last worked on (-1: at rest, before the first step) and
+``marks`` the ``(op, slot)`` of each of the last K steps, oldest first (``(-1, -1)`` for a
+board cell no step has marked yet; ``()`` when K = 0, today's world, where the order of steps
+on different slots leaves no trace):
 
 - ``kind``: 0 empty, 1..4 a shape (circle, square, triangle, diamond), 5 covered by a lid
   (a covered slot keeps no other attribute: the lid hides, and the state forgets, what was
   under it);
 - ``colour``: index into :data:`COLOURS` (0 grey is the colour of a freshly placed object);
 - ``fill``: 0 outline, 1 solid; ``raised``: 0 on its mat, 1 lifted.
+
+**Order marks** (``geoworld synth --order-marks K``): every step appends ``(op index in
+:data:`OPS`, slot)`` to the board and the oldest cell drops off, so the goal frame shows which
+operation was done where, in order, for its last K steps (``render.py`` draws the board along
+the top of the frame: one cell per mark, upper half the operation's colour, lower half the
+slot's). Marks never change what an action may do.
 
 Empty and covered slots have colour = fill = raised = 0. Every state attribute is drawn
 visibly (``render.py``; the hand rests beside its slot between steps); nuisance (background,
@@ -75,9 +84,13 @@ KINDS = ("empty", *SHAPES, "covered")
 OPS = ("place", "paint", "fill", "lift", "lower", "move", "remove", "cover", "glyph")
 
 Slot = tuple[int, int, int, int]
-State = tuple[tuple[Slot, ...], int]  # (slots, hand slot or -1)
+Mark = tuple[int, int]  # (op index in OPS, slot); NO_MARK for an unmarked board cell
+State = tuple[tuple[Slot, ...], int, tuple[Mark, ...]]  # (slots, hand slot or -1, marks)
 EMPTY_SLOT: Slot = (EMPTY, 0, 0, 0)
 REST = -1  # the hand before the first step
+NO_MARK: Mark = (-1, -1)
+#: Most order marks a world may keep (the board along the top of the frame).
+MAX_ORDER_MARKS = 12
 
 
 @dataclass(frozen=True)
@@ -157,9 +170,10 @@ def apply_effect(
 ) -> State | None:
     """The state after ``effect``, or None when it is not applicable (see module table).
 
-    ``reach[h]`` is the set of slots the hand at slot ``h`` can work on (None: no limit).
+    ``reach[h]`` is the set of slots the hand at slot ``h`` can work on (None: no limit). The
+    order-mark board (if the state has one) shifts by one and records ``(op, slot)``.
     """
-    slots, hand = state
+    slots, hand, marks = state
     if reach is not None and hand != REST and effect.slot not in reach[hand]:
         return None
     k, c, f, r = slots[effect.slot]
@@ -202,33 +216,54 @@ def apply_effect(
         out = list(slots)
         out[effect.dest] = slots[effect.slot]
         out[effect.slot] = EMPTY_SLOT
-        return tuple(out), effect.dest
+        return tuple(out), effect.dest, _marked(marks, effect)
     else:
         raise ValueError(f"unknown op {op!r}")
     out = list(slots)
     out[effect.slot] = new
-    return tuple(out), effect.slot
+    return tuple(out), effect.slot, _marked(marks, effect)
+
+
+def _marked(marks: tuple[Mark, ...], effect: Effect) -> tuple[Mark, ...]:
+    """The board after ``effect``: shifted by one, the step's ``(op, slot)`` last."""
+    if not marks:
+        return marks
+    return (*marks[1:], (OPS.index(effect.op), effect.slot))
+
+
+def with_marks(state: State, count: int) -> State:
+    """``state`` with an empty board of ``count`` order marks (``count`` 0: none)."""
+    if not 0 <= count <= MAX_ORDER_MARKS:
+        raise ValueError(f"order marks must be in 0..{MAX_ORDER_MARKS}, got {count}")
+    return state[0], state[1], (NO_MARK,) * count
 
 
 def state_from_json(obj: dict[str, Any]) -> State:
-    """``{"slots": [[kind, colour, fill, raised], ...], "hand": h}`` -> state."""
+    """``{"slots": [[kind, colour, fill, raised], ...], "hand": h[, "marks": [[op, slot],
+    ...]]}`` -> state (no ``marks``: a world without an order board)."""
     slots = tuple(tuple(int(x) for x in slot) for slot in obj["slots"])
-    return slots, int(obj["hand"])  # type: ignore[return-value]
+    marks = tuple((int(m[0]), int(m[1])) for m in obj.get("marks", ()))
+    return slots, int(obj["hand"]), marks  # type: ignore[return-value]
 
 
 def state_to_json(state: State) -> dict[str, Any]:
-    slots, hand = state
-    return {"slots": [list(slot) for slot in slots], "hand": hand}
+    """The JSON form of :func:`state_from_json`; ``marks`` only where the world has a board,
+    so the files of a world without one are as before order marks existed."""
+    slots, hand, marks = state
+    out: dict[str, Any] = {"slots": [list(slot) for slot in slots], "hand": hand}
+    if marks:
+        out["marks"] = [list(m) for m in marks]
+    return out
 
 
-def initial_state(slots: Sequence[Slot]) -> State:
-    """A start state: these slots, the hand at rest."""
-    return tuple(tuple(s) for s in slots), REST  # type: ignore[return-value]
+def initial_state(slots: Sequence[Slot], marks: int = 0) -> State:
+    """A start state: these slots, the hand at rest, an empty board of ``marks`` cells."""
+    return with_marks((tuple(tuple(s) for s in slots), REST, ()), marks)  # type: ignore[arg-type]
 
 
 def describe_state(state: State, slot_names: Sequence[str]) -> str:
     """One readable line, e.g. ``left: red solid circle; right: empty; hand: left``."""
-    slots, hand = state
+    slots, hand, marks = state
     parts = []
     for name, (k, c, f, r) in zip(slot_names, slots, strict=True):
         if is_shape(k):
@@ -237,6 +272,9 @@ def describe_state(state: State, slot_names: Sequence[str]) -> str:
         else:
             parts.append(f"{name}: {KINDS[k]}")
     parts.append(f"hand: {'rest' if hand == REST else slot_names[hand]}")
+    if marks:
+        done = [f"{OPS[op]} {slot_names[slot]}" for op, slot in marks if op >= 0]
+        parts.append("marks: " + (", ".join(done) if done else "none"))
     return "; ".join(parts)
 
 

@@ -27,7 +27,7 @@ from geoworld_cli.cli.common import (
     print_json,
 )
 from geoworld_cli.cli.options import Given, config_options, field_help
-from geoworld_cli.planning.config import METHODS, PlanConfig
+from geoworld_cli.planning.config import METHODS, MODEL_METHODS, PlanConfig
 
 
 def register(app: typer.Typer) -> None:
@@ -70,12 +70,12 @@ def plan(
     source = str(config) if config else "config"
     section = recipe_section(recipe, "plan", source)
     methods = method or [section.get("method", "cem")]
-    any_model = any(m in ("cem", "exhaustive") for m in methods)
+    any_model = any(m in MODEL_METHODS for m in methods)
     any_cem = "cem" in methods
     prior_keys = ("prior_weight", "prior_smoothing", "prior_start", "prior_proposals")
     configs = []
     for m in methods:  # every config is validated before the run directory is touched
-        uses_model = m in ("cem", "exhaustive")
+        uses_model = m in MODEL_METHODS
         # A recipe's or the command line's checkpoint applies to the model methods only.
         # ... and the step prior to cem only (alone, another method rejects a weight > 0).
         prior_applies = m == "cem" or not any_cem
@@ -85,6 +85,7 @@ def plan(
             if k != "method"
             and (uses_model or k != "checkpoint")
             and (prior_applies or k not in prior_keys)
+            and (m == "oracle" or k != "oracle_ties")
         }
         overrides = dict(given, method=m)
         if not (uses_model or not any_model):  # with model-free methods only, let it fail
@@ -92,6 +93,8 @@ def plan(
         if not prior_applies:
             for key in prior_keys:
                 overrides.pop(key, None)
+        if m != "oracle" and "oracle" in methods:  # the oracle's tie rule is its own
+            overrides.pop("oracle_ties", None)
         cfg = build_config(PlanConfig, values, overrides, source=source, section="plan")
         configs.append(cfg)
     rd = open_run(run, from_run)
@@ -106,7 +109,7 @@ def plan(
                         f"[green]{lit(s.key)}[/] is up to date (same config and inputs); "
                         "use --force to rerun it"
                     )
-            if cfg.method in ("cem", "exhaustive"):
+            if cfg.method in MODEL_METHODS:
                 for h in cfg.horizons:
                     gap = search_gap_report(rd, cfg.checkpoint, h, cfg.restrict_to_task)
                     if gap is not None and gap not in gaps:

@@ -17,7 +17,11 @@
   lexicographically first sequence of T *applicable* steps is returned (``reached`` false); if
   not even that exists, the first candidate action repeated T times. Candidates are all actions,
   or the task's actions (``World.task_actions``) with the task restriction. Episodes with the
-  same (start, goal) states share one search.
+  same (start, goal) states share one search. With ``--oracle-ties prior`` (the true-world
+  ceiling, "True world + prior") the goal-reaching sequence of the highest train-split
+  step-chain probability is returned instead: a planner that knows the true dynamics and
+  breaks the ties it cannot see with the prior. Its ``valid_sequences`` give the bound of an
+  order-blind planner that picks uniformly among them, E[1/n].
 """
 
 from __future__ import annotations
@@ -174,13 +178,17 @@ def oracle_search(
     horizon: int,
     actions: Sequence[int],
     max_states: int = 2_000_000,
+    prior: tuple[Sequence[float], Sequence[Sequence[float]]] | None = None,
 ) -> OracleResult:
     """Search the true transition ``step(state, action) -> state | None`` (None = invalid).
 
     Forward layers L_0 = {start}, L_{t+1} = {step(s, a)}; then the number of paths of length T
     to ``goal`` from every state by dynamic programming backwards, counting each action
     sequence once. The returned sequence is the lexicographically first (in ``actions`` sorted
-    ascending) that reaches ``goal``; without one, the first sequence of T valid steps.
+    ascending) that reaches ``goal``; with ``prior = (log p0 (A,), log P (A, A))`` it is the
+    goal-reaching sequence of the highest prior log-probability (exact, a Viterbi pass over
+    the layers restricted to states that still reach the goal; ties: the lexicographically
+    first). Without a goal-reaching sequence, the first sequence of T valid steps.
     States must be hashable. A layer of more than ``max_states`` states is a ConfigError.
     """
     acts = sorted({int(a) for a in actions})
@@ -229,9 +237,48 @@ def oracle_search(
                     break
         return tuple(seq)
 
+    if count > 0 and prior is not None:
+        return OracleResult(
+            _most_likely_path(layers, paths, start, goal, horizon, prior), count, True
+        )
     if count > 0:
         return OracleResult(walk(paths), count, True)
     return OracleResult(walk(alive), 0, False)
+
+
+#: Log-probabilities closer than this count as tied (float sums in different orders differ).
+TIE_TOLERANCE = 1e-9
+
+
+def _most_likely_path(layers, paths, start, goal, horizon: int, prior) -> tuple[int, ...]:
+    """The goal-reaching path of highest ``log p0(a_1) + sum log P(a_{t+1} | a_t)``.
+
+    Forward Viterbi over (state, last action) at each depth, only through states from which
+    the goal is still reachable in the remaining steps (``paths[t][s] > 0``). Candidates are
+    visited in ascending action order and replaced only by a score better by more than
+    ``TIE_TOLERANCE`` nats, so ties (up to the rounding of sums taken in another order) go to
+    the lexicographically first sequence.
+    """
+    log_p0, log_tr = prior
+    # best[(state, last action)] = (log-prob, sequence)
+    best: dict = {}
+    for a, s2 in sorted(layers[0][start].items()):
+        if paths[1].get(s2, 0) > 0:
+            best[(s2, a)] = (float(log_p0[a]), (a,))
+    for t in range(1, horizon):
+        nxt: dict = {}
+        for (s, last), (lp, seq) in sorted(best.items(), key=lambda kv: kv[1][1]):
+            for a, s2 in sorted(layers[t][s].items()):
+                if paths[t + 1].get(s2, 0) <= 0:
+                    continue
+                cand = lp + float(log_tr[last][a])
+                old = nxt.get((s2, a))
+                if old is None or cand > old[0] + TIE_TOLERANCE:
+                    nxt[(s2, a)] = (cand, seq + (a,))
+        best = nxt
+    ends = [v for (s, _), v in best.items() if s == goal]
+    top = max(v[0] for v in ends)
+    return min(v[1] for v in ends if v[0] >= top - TIE_TOLERANCE)
 
 
 class OraclePlanner:
@@ -244,10 +291,21 @@ class OraclePlanner:
 
     name = "oracle"
 
-    def __init__(self, world, restrict_to_task: bool = False, max_states: int = 2_000_000):
+    def __init__(
+        self,
+        world,
+        restrict_to_task: bool = False,
+        max_states: int = 2_000_000,
+        prior=None,
+    ):
         self.world = world
         self.restrict_to_task = restrict_to_task
         self.max_states = max_states
+        # ties among goal-reaching sequences: the prior's most likely (a TransitionPrior), or
+        # the lexicographically first
+        self.prior = (
+            None if prior is None else (prior.start.log().tolist(), prior.transition.log().tolist())
+        )
         self._memo: dict[tuple, OracleResult] = {}
         # Episodes of one task share most of their reachable states: memoise the transitions.
         self._step = functools.lru_cache(maxsize=1 << 21)(world.step)
@@ -288,7 +346,13 @@ class OraclePlanner:
             res = self._memo.get(key)
             if res is None:
                 res = oracle_search(
-                    self._step, start, goal, horizon, cand, max_states=self.max_states
+                    self._step,
+                    start,
+                    goal,
+                    horizon,
+                    cand,
+                    max_states=self.max_states,
+                    prior=self.prior,
                 )
                 self._memo[key] = res
             seq = res.sequence if res.sequence is not None else (cand[0],) * horizon

@@ -8,9 +8,13 @@ from typing import Any, Literal
 
 from geoworld_cli.config import check, check_between, check_seed, setting
 
-Method = Literal["cem", "random", "retrieval", "oracle", "exhaustive"]
+Method = Literal[
+    "cem", "random", "retrieval", "oracle", "exhaustive", "chain", "endpoints", "sequence"
+]
 MODEL_METHODS = ("cem", "exhaustive")
-MODEL_FREE_METHODS = ("random", "retrieval", "oracle")
+#: Planners that learn from the training split but use no world model (``model_free.py``).
+LEARNED_MODEL_FREE = ("chain", "endpoints", "sequence")
+MODEL_FREE_METHODS = ("random", "retrieval", "oracle") + LEARNED_MODEL_FREE
 METHODS = MODEL_METHODS + MODEL_FREE_METHODS
 
 #: Fields that only change speed or memory, not the plans (kept out of the config hash).
@@ -47,8 +51,11 @@ class PlanConfig:
 
     method: Method = setting(
         "cem",
-        "cem (default), random, retrieval, oracle (synthetic data: the true world) or "
-        "exhaustive (all A^T sequences); repeat for several.",
+        "cem (default), exhaustive (all A^T sequences), or a planner without a world model: "
+        "random, retrieval, chain (the train-split step chain's most likely sequence), "
+        "endpoints (step classifiers on the start and goal + the chain), sequence (a learned "
+        "model of the steps given start and goal + the chain), oracle (synthetic data: the "
+        "true world); repeat for several.",
         flags=("--method",),
     )
     checkpoint: Literal["sft", "grl", "none"] | None = setting(
@@ -90,6 +97,16 @@ class PlanConfig:
     )
     exhaustive_limit: int = setting(2_000_000, "Largest A^T exhaustive search accepts.")
     oracle_max_states: int = setting(2_000_000, "Largest BFS layer of the oracle.", cli=False)
+    oracle_ties: Literal["id", "prior"] = setting(
+        "id",
+        "oracle only: which of the sequences that reach the true goal it returns: id (the "
+        "lowest step ids; the task oracle) or prior (the most likely under the train-split "
+        "step chain: the true-world ceiling, stage label 'oracle_prior').",
+    )
+    sequence_steps: int = setting(
+        600, "sequence only: training steps of the sequence model (AdamW, batch 256)."
+    )
+    sequence_hidden: int = setting(256, "sequence only: hidden width of the sequence model.")
     goal_projection: Literal["target", "online"] = setting(
         "target", "Goal encoding: target (EMA, default) or online."
     )
@@ -162,6 +179,16 @@ class PlanConfig:
         check(self.exhaustive_limit >= 1, "exhaustive_limit", self.exhaustive_limit, ">= 1")
         check(self.oracle_max_states >= 1, "oracle_max_states", self.oracle_max_states, ">= 1")
         check(self.episode_block >= 1, "episode_block", self.episode_block, "an integer >= 1")
+        check(
+            self.oracle_ties in ("id", "prior"), "oracle_ties", self.oracle_ties, "'id' or 'prior'"
+        )
+        if self.oracle_ties == "prior":
+            check(
+                self.method == "oracle",
+                "oracle_ties",
+                self.oracle_ties,
+                f"'id' for method {self.method} (only the oracle breaks ties)",
+            )
         check(bool(self.split), "split", self.split, "a split label such as 'test'")
         check(
             all(ch.isascii() and (ch.isalnum() or ch == "_") for ch in self.tag),
@@ -236,6 +263,8 @@ class PlanConfig:
         check_between(self.episode_block, "episode_block", 1, 1_000_000)
         check_between(self.prior_weight, "prior_weight", 0.0, 1e6)
         check_between(self.prior_smoothing, "prior_smoothing", 0.0, 1e6)
+        check_between(self.sequence_steps, "sequence_steps", 1, 1_000_000)
+        check_between(self.sequence_hidden, "sequence_hidden", 1, 65_536)
         check_seed(self.seed)
         check_seed(self.val_seed, "val_seed")
 
@@ -248,14 +277,20 @@ class PlanConfig:
         return self.method == "cem" and self.prior_proposals > 0
 
     @property
+    def oracle_prior(self) -> bool:
+        """The true-world ceiling: the oracle breaking ties with the step prior."""
+        return self.method == "oracle" and self.oracle_ties == "prior"
+
+    @property
     def label(self) -> str:
         """The method as it appears in stage keys: ``cem``, ``cem_task`` (task restriction),
-        ``cem_prior`` (step prior in the score), ``cem_proposals`` (prior proposals), or
-        several, always in this order (``cem_task_prior_proposals``)."""
+        ``cem_prior`` (step prior in the score; ``oracle_prior``: ties broken by it),
+        ``cem_proposals`` (prior proposals), or several, always in this order
+        (``cem_task_prior_proposals``)."""
         return (
             self.method
             + ("_task" if self.restrict_to_task else "")
-            + ("_prior" if self.uses_prior else "")
+            + ("_prior" if self.uses_prior or self.oracle_prior else "")
             + ("_proposals" if self.uses_proposals else "")
         )
 
@@ -288,6 +323,14 @@ class PlanConfig:
             keep |= {"retrieval_metric"}
         elif self.method == "oracle":
             keep |= {"oracle_max_states"}
+            if self.oracle_prior:  # without it the config (and its hash) is as before
+                keep |= {"oracle_ties", "prior_smoothing", "prior_start"}
+        elif self.method == "chain":
+            keep |= {"prior_smoothing", "prior_start"}
+        elif self.method == "endpoints":
+            keep |= {"prior_smoothing"}
+        elif self.method == "sequence":
+            keep |= {"prior_smoothing", "sequence_steps", "sequence_hidden"}
         values = {k: getattr(self, k) for k in sorted(keep)}
         values["horizon"] = horizon
         return values

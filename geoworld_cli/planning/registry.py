@@ -6,7 +6,10 @@
 | ``exhaustive`` | sft / grl | ``exhaustive.ExhaustivePlanner`` | all A^T sequences |
 | ``random`` | none | ``baselines.RandomPlanner`` | uniform over the candidates |
 | ``retrieval`` | none | ``baselines.RetrievalPlanner`` | nearest training episode |
-| ``oracle`` | none | ``baselines.OraclePlanner`` | the synthetic world's truth |
+| ``oracle`` | none | ``baselines.OraclePlanner`` | true world (ties: id or prior) |
+| ``chain`` | none | ``model_free.ChainPlanner`` | the train-split step chain's Viterbi path |
+| ``endpoints`` | none | ``model_free.EndpointPlanner`` | start/goal step classifiers + chain |
+| ``sequence`` | none | ``model_free.SequencePlanner`` | p(steps given start, goal) + chain |
 
 Adding a planner is one builder and one entry of :data:`PLANNERS`: a builder takes the
 :class:`PlannerContext` of the stage (its config, the horizon, the feature store and dataset,
@@ -115,27 +118,51 @@ def build_random(ctx: PlannerContext):
     return RandomPlanner(ctx.num_actions, ctx.cfg.seed, ctx.mask)
 
 
+def endpoint_features(store) -> Callable[[Sequence], tuple[Tensor, Tensor]]:
+    """``episodes -> (start (E, D), goal (E, D))`` raw float32 features of the store."""
+    import numpy as np
+
+    def features(episodes: Sequence) -> tuple[Tensor, Tensor]:
+        q = np.ascontiguousarray(store.episode_states(episodes))
+        return torch.from_numpy(q[:, 0].copy()), torch.from_numpy(q[:, -1].copy())
+
+    return features
+
+
+def training_episodes(ctx: PlannerContext, horizon: int, method: str) -> list:
+    """The training split's episodes of ``horizon`` with features (DataError if none)."""
+    from geoworld_cli.planning.episodes import episodes_for
+
+    train, _ = episodes_for(ctx.store, ctx.ds, horizon, ctx.cfg.convention, "train")
+    if not train:
+        raise DataError(
+            ctx.store.root,
+            None,
+            f"{method} needs training episodes of horizon {horizon} with features; the "
+            f"split 'train' has none",
+        )
+    return train
+
+
+def fitted_prior(ctx: PlannerContext):
+    """The train-split step chain (``prior.py``), recorded in the summary."""
+    from geoworld_cli.planning.prior import fit_from_dataset
+
+    prior = fit_from_dataset(ctx.ds, ctx.cfg.prior_smoothing, ctx.cfg.prior_start)
+    ctx.info["prior"] = prior.to_dict()
+    return prior
+
+
 def build_retrieval(ctx: PlannerContext):
     import numpy as np
 
     from geoworld_cli.planning.baselines import RetrievalPlanner
-    from geoworld_cli.planning.episodes import episodes_for
 
     cfg, store, horizon = ctx.cfg, ctx.store, ctx.horizon
-    train, _ = episodes_for(store, ctx.ds, horizon, cfg.convention, "train")
-    if not train:
-        raise DataError(
-            store.root,
-            None,
-            f"retrieval needs training episodes of horizon {horizon} with features; the "
-            f"split 'train' has none",
-        )
+    train = training_episodes(ctx, horizon, "retrieval")
     x = store.episode_states(train)
     actions = torch.tensor([list(e.actions) for e in train], dtype=torch.int64)
-
-    def features(episodes: Sequence) -> tuple[Tensor, Tensor]:
-        q = np.ascontiguousarray(store.episode_states(episodes))
-        return torch.from_numpy(q[:, 0]), torch.from_numpy(q[:, -1])
+    features = endpoint_features(store)
 
     return RetrievalPlanner(
         torch.from_numpy(np.ascontiguousarray(x[:, 0])),
@@ -199,18 +226,77 @@ def oracle_planner(cfg, ds, num_actions: int):
 
 
 def build_oracle(ctx: PlannerContext):
-    return oracle_planner(ctx.cfg, ctx.ds, ctx.num_actions)
+    planner = oracle_planner(ctx.cfg, ctx.ds, ctx.num_actions)
+    if ctx.cfg.oracle_ties == "prior":
+        prior = fitted_prior(ctx)
+        planner.prior = (prior.start.log().tolist(), prior.transition.log().tolist())
+    return planner
+
+
+def build_chain(ctx: PlannerContext):
+    from geoworld_cli.planning.model_free import ChainPlanner
+
+    prior = fitted_prior(ctx)
+    return ChainPlanner(prior.start.log(), prior.transition.log(), ctx.mask)
+
+
+def build_endpoints(ctx: PlannerContext):
+    from geoworld_cli.planning.model_free import EndpointPlanner, Standardiser, fit_softmax
+
+    # every training step once: its pre clip starts it, its post clip ends it
+    steps = training_episodes(ctx, 1, "endpoints")
+    x = torch.from_numpy(ctx.store.episode_states(steps))  # (N, 2, D)
+    y = torch.tensor([e.actions[0] for e in steps], dtype=torch.int64)
+    standardise = Standardiser.fit(x.reshape(-1, x.shape[-1]))
+    first = fit_softmax(standardise(x[:, 0]), y, ctx.num_actions)
+    last = fit_softmax(standardise(x[:, 1]), y, ctx.num_actions)
+    prior = fitted_prior(ctx)
+    ctx.info["classifier_train_steps"] = len(steps)
+    return EndpointPlanner(
+        first, last, standardise, prior.transition.log(), endpoint_features(ctx.store), ctx.mask
+    )
+
+
+def build_sequence(ctx: PlannerContext):
+    from geoworld_cli.planning.model_free import (
+        SequencePlanner,
+        Standardiser,
+        train_sequence_model,
+    )
+
+    cfg = ctx.cfg
+    train = training_episodes(ctx, ctx.horizon, "sequence")
+    features = endpoint_features(ctx.store)
+    start, goal = features(train)
+    standardise = Standardiser.fit(torch.cat([start, goal]))
+    actions = torch.tensor([list(e.actions) for e in train], dtype=torch.int64)
+    model = train_sequence_model(
+        standardise(start),
+        standardise(goal),
+        actions,
+        ctx.num_actions,
+        steps=cfg.sequence_steps,
+        hidden=cfg.sequence_hidden,
+        seed=cfg.seed,
+    )
+    prior = fitted_prior(ctx)
+    ctx.info["sequence_train_episodes"] = len(train)
+    return SequencePlanner(model, standardise, prior.transition.log(), features, ctx.mask)
 
 
 def finish_oracle(planner, extra: dict[str, Any]) -> dict[str, Any]:
     """How often the oracle reached the goal and how ambiguous the episodes are."""
     if "valid_sequences" not in extra:
         return {}
-    valid = extra["valid_sequences"]
+    valid = extra["valid_sequences"].double()
+    inverse = torch.where(valid > 0, 1.0 / valid.clamp(min=1), torch.zeros_like(valid))
     return {
         "oracle_reached": float(extra["reached"].double().mean()),
-        "oracle_mean_valid_sequences": float(valid.double().mean()),
+        "oracle_mean_valid_sequences": float(valid.mean()),
         "oracle_ambiguous": float((valid > 1).double().mean()),
+        # E[1/n] (percent): the success rate of a planner that knows the true dynamics and picks
+        # uniformly among the n sequences that reach the goal (an order-blind energy's bound)
+        "oracle_expected_sr_uniform": 100.0 * float(inverse.mean()),
     }
 
 
@@ -221,6 +307,9 @@ PLANNERS: dict[str, PlannerSpec] = {
     "random": PlannerSpec(build_random),
     "retrieval": PlannerSpec(build_retrieval, finish=finish_retrieval),
     "oracle": PlannerSpec(build_oracle, inputs=oracle_inputs, finish=finish_oracle),
+    "chain": PlannerSpec(build_chain),
+    "endpoints": PlannerSpec(build_endpoints),
+    "sequence": PlannerSpec(build_sequence),
 }
 
 

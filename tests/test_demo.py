@@ -36,7 +36,7 @@ def test_demo_test_preset_end_to_end_and_resume(tmp_path: Path):
     # and let the prior propose CEM samples
     models = {f"{g} {c} (paper)" for g in ("GeoWorld", "Euclidean") for c in ("SFT", "SFT+GRL")}
     models |= {f"{g} SFT+GRL (paper, prior, proposals)" for g in ("GeoWorld", "Euclidean")}
-    assert {"Random", "Retrieval", "Oracle (task)"} | models <= labels
+    assert {"Random", "Retrieval", "True world, id ties (task)"} | models <= labels
     for png in out["plots"].values():
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A rerun skips every sub-stage that is up to date.

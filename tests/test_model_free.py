@@ -40,7 +40,7 @@ def brute_best(unary, log_tr, allowed=None):
         best, best_s = None, -math.inf
         for seq in itertools.product(cand, repeat=t_len):
             s = sum(float(unary[i, t, x]) for t, x in enumerate(seq))
-            s += sum(float(log_tr[x, y]) for x, y in zip(seq[:-1], seq[1:]))
+            s += sum(float(log_tr[x, y]) for x, y in zip(seq[:-1], seq[1:], strict=True))
             if s > best_s + 1e-12:
                 best, best_s = seq, s
         out.append(best)
@@ -63,7 +63,7 @@ def test_viterbi_equals_brute_force(horizon):
         s = sequence_log_score(unary, log_tr, got)
         for i in range(len(got)):
             ref = sum(float(unary[i, t, x]) for t, x in enumerate(got[i].tolist()))
-            ref += sum(float(log_tr[x, y]) for x, y in zip(got[i, :-1], got[i, 1:]))
+            ref += sum(float(log_tr[x, y]) for x, y in zip(got[i, :-1], got[i, 1:], strict=True))
             assert math.isclose(float(s[i]), ref, rel_tol=1e-12, abs_tol=1e-12)
 
 
@@ -144,13 +144,15 @@ def test_sequence_model_is_seeded_and_learns_a_deterministic_map():
     goal = torch.cat([onehot[:, 2], torch.zeros(n, a)], 1)
     m1 = train_sequence_model(start, goal, acts, a, steps=300, hidden=64, seed=3)
     m2 = train_sequence_model(start, goal, acts, a, steps=300, hidden=64, seed=3)
-    for p1, p2 in zip(m1.parameters(), m2.parameters()):
+    for p1, p2 in zip(m1.parameters(), m2.parameters(), strict=True):
         assert torch.equal(p1, p2)
     with torch.no_grad():
         acc = (m1(start, goal).argmax(-1) == acts).float().mean()
     assert acc > 0.95
     m3 = train_sequence_model(start, goal, acts, a, steps=300, hidden=64, seed=4)
-    assert any(not torch.equal(p1, p3) for p1, p3 in zip(m1.parameters(), m3.parameters()))
+    assert any(
+        not torch.equal(p1, p3) for p1, p3 in zip(m1.parameters(), m3.parameters(), strict=True)
+    )
 
 
 @pytest.mark.parametrize("horizon", [2, 3, 4, 5])
@@ -175,7 +177,7 @@ def test_oracle_with_prior_ties_is_the_most_likely_goal_reaching_sequence(tmp_pa
         assert res.count == len(hits) and res.reached
 
         def logp(seq):
-            return lp0[seq[0]] + sum(ltr[x][y] for x, y in zip(seq[:-1], seq[1:]))
+            return lp0[seq[0]] + sum(ltr[x][y] for x, y in zip(seq[:-1], seq[1:], strict=True))
 
         best = max(logp(s) for s in hits)
         first_best = next(s for s in hits if logp(s) >= best - 1e-12)

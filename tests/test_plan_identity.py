@@ -116,6 +116,7 @@ def _expected(cfg: PlanConfig, horizon: int, base_root, model) -> dict:
             if cfg.method == "cem"
             else None
         ),
+        "oracle_ties": "id" if cfg.method == "oracle" else None,
         # the fixture's sft stage records neither an objective nor a seed
         "geometry": model.config.geometry if with_model else None,
         "objective": "anticollapse" if with_model else None,

@@ -176,7 +176,7 @@ def test_hand_computed_metrics_rows_and_errors(two_runs):
         "GeoWorld SFT",
         "GeoWorld SFT (task)",
         "GeoWorld SFT+GRL",
-        "Oracle",
+        "True world, id ties",
     ]
     assert report["horizons"] == [3, 4]
     rows = {r["label"]: r for r in report["rows"]}
@@ -207,7 +207,7 @@ def test_hand_computed_metrics_rows_and_errors(two_runs):
     assert perfect["horizons"]["3"]["miou"] == 100.0
     assert perfect["errors"]["3"]["failures"] == 0
     assert perfect["errors"]["3"]["model_error"] is None
-    assert rows["Oracle"]["errors"]["3"] is None  # no energies at all
+    assert rows["True world, id ties"]["errors"]["3"] is None  # no energies at all
     # Euclidean SFT run: e0 (success) and e1 -> SR 50, mAcc 5/6, mIoU (100 + 50)/2 = 75.
     e = rows["Euclidean SFT"]["horizons"]
     assert e["3"]["sr"] == pytest.approx(50.0)

@@ -10,10 +10,13 @@ identities existed) is a one-line RunError telling the user to rerun ``geoworld 
 Row labels follow the paper: the run's model geometry names the model ("GeoWorld" for the
 Poincaré ball, "Euclidean" for the V-JEPA 2 baseline), checkpoint ``sft`` is "SFT" and ``grl``
 is "SFT+GRL" (GRL starts from the SFT checkpoint). Model-free baselines are "Random",
-"Retrieval", "Oracle"; a non-CEM method that uses a checkpoint carries both, e.g.
-"GeoWorld SFT (Exhaustive)"; a plan restricted to the episode's task actions adds "task", one
-scored with the step prior adds "prior", e.g. "GeoWorld SFT (task, prior)"; the paper's
-objective (``objective = "paper"``) adds "paper"; a ``--tag`` is appended in braces.
+"Retrieval", "Step chain", "Endpoints + chain", "Sequence model + chain"; the oracles are
+"True world, id ties" (the true dynamics, the lowest-id goal-reaching sequence: not a
+ceiling) and "True world + prior" (ties broken by the step prior: the ceiling); a non-CEM
+method that uses a checkpoint carries both, e.g. "GeoWorld SFT (Exhaustive)"; a plan
+restricted to the episode's task actions adds "task", one scored with the step prior adds
+"prior", e.g. "GeoWorld SFT (task, prior)"; the paper's objective (``objective = "paper"``)
+adds "paper"; a ``--tag`` is appended in braces.
 """
 
 from __future__ import annotations
@@ -37,7 +40,13 @@ METRIC_NAMES = {"sr": "SR", "macc": "mAcc", "miou": "mIoU"}
 METHOD_NAMES = {
     "random": "Random",
     "retrieval": "Retrieval",
-    "oracle": "Oracle",
+    "chain": "Step chain",
+    "endpoints": "Endpoints + chain",
+    "sequence": "Sequence model + chain",
+    # the oracle knows the true dynamics; which of the goal-reaching sequences it returns is
+    # its tie rule: the lowest step ids (not a ceiling) or the step prior's most likely
+    "oracle": "True world, id ties",
+    "oracle_prior": "True world + prior",
     "exhaustive": "Exhaustive",
     "cem": "CEM",
 }
@@ -57,7 +66,22 @@ MACC_DESCRIPTIONS = {
 
 # Row order as in the paper: baselines, then the models (Euclidean before GeoWorld, SFT before
 # SFT+GRL), then other searches over a model, then the oracle.
-_METHOD_RANK = {"random": 0, "retrieval": 1, "cem": 2, "exhaustive": 3, "oracle": 4}
+_METHOD_RANK = {
+    "random": 0,
+    "retrieval": 1,
+    "chain": 1.1,
+    "endpoints": 1.2,
+    "sequence": 1.3,
+    "cem": 2,
+    "exhaustive": 3,
+    "oracle": 4,
+    "oracle_prior": 4.1,
+}
+#: Rows of planners that learn from the training split without a world model: the best of them
+#: is the "best model-free planner" of a table (random and the oracles are not among them).
+MODEL_FREE_BASELINES = ("retrieval", "chain", "endpoints", "sequence")
+#: The true-world ceiling of a table (synthetic worlds only).
+CEILING_METHOD = "oracle_prior"
 _GEOMETRY_RANK = {None: 0, "euclidean": 1, "hyperbolic": 2}
 _CHECKPOINT_RANK = {"none": 0, "sft": 1, "grl": 2}
 
@@ -82,10 +106,13 @@ class PlanSet:
     def from_identity(cls, run: RunDir, key: str, folder: Path, ident: dict[str, Any]) -> PlanSet:
         """The plan set that ``ident`` (a checked ``identity``, ``read_identity``) describes."""
         uses_model = ident["checkpoint"] != "none"
+        method = ident["method"]
+        if method == "oracle" and ident.get("oracle_ties") == "prior":
+            method = CEILING_METHOD
         return cls(
             run=run,
             key=key,
-            method=ident["method"],
+            method=method,
             checkpoint=ident["checkpoint"],
             horizon=ident["horizon"],
             folder=folder,

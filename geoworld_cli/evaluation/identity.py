@@ -17,6 +17,7 @@ Fields (every method writes every field; ``None`` where it does not apply):
 | ``tag`` | the ``--tag`` of the stage, ``""`` if none |
 | ``plan_seed`` | the plan stage's seed |
 | ``cem_budget`` | ``{"samples", "elites", "iterations"}`` for cem, else None |
+| ``oracle_ties`` | the oracle's tie rule, ``"id"`` / ``"prior"`` (None otherwise; may be absent) |
 | ``geometry`` | ``"hyperbolic"`` / ``"euclidean"`` of the model (None without one) |
 | ``objective`` | ``"paper"`` / ``"anticollapse"`` the model was trained with |
 | ``training_seed`` | seed of the checkpoint's training stage (None if not recorded) |
@@ -52,6 +53,7 @@ PLAN_FIELDS = (
     "tag",
     "plan_seed",
     "cem_budget",
+    "oracle_ties",
 )
 MODEL_FIELDS = ("geometry", "objective", "training_seed", "model_preset", "training_run")
 #: The fields ``evaluate`` reads: a summary lacking one is from before identities existed.
@@ -134,6 +136,7 @@ def plan_identity(run: RunDir, cfg: Any, horizon: int) -> dict[str, Any]:
             if cem
             else None
         ),
+        "oracle_ties": cfg.oracle_ties if cfg.method == "oracle" else None,
     }
     model = model_run_identity(run, cfg.checkpoint) if uses_model else {}
     out.update({k: model.get(k) for k in MODEL_FIELDS})

@@ -55,7 +55,15 @@ def _configs():
 
 #: Fields added after the pin, with the value that leaves every stage as before (a plan
 #: stage's hash leaves them out at that value: ``PlanConfig.stage_config``).
-ADDED_SINCE = {"PlanConfig": {"prior_proposals": 0.0}, "SynthConfig": {"order_marks": 0}}
+ADDED_SINCE = {
+    "PlanConfig": {
+        "prior_proposals": 0.0,
+        "oracle_ties": "id",
+        "sequence_steps": 600,
+        "sequence_hidden": 256,
+    },
+    "SynthConfig": {"order_marks": 0},
+}
 
 
 def pinned_hash(cfg) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from geoworld_cli.evaluation.bounds import render_bounds
 from geoworld_cli.evaluation.gather import METRICS
 
 
@@ -94,6 +95,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         lines.append("Rows with several seeds: mean ± sample std (ddof 1) over the seeds.")
     lines.append("Episodes: " + "; ".join(_episode_note(rows, h) for h in horizons) + ".")
     lines += render_comparisons(report)
+    lines += render_bounds(report)
 
     err_rows = [
         (row["label"], h, e)

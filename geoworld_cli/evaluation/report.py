@@ -11,7 +11,7 @@ names other modules use.
      "horizons": [3, 4], "metrics": ["sr", "macc", "miou"], "units": "percent",
      "runs": [{"name", "path"}], "setting_columns": ["sft.lam", ...],
      "bootstrap": {"resamples": 10000, "seed": 0, "level": 0.95},
-     "rows": [<entry>], "comparisons": [<comparison>]}
+     "rows": [<entry>], "comparisons": [<comparison>], "bounds": <bounds.table_bounds>}
 
 An entry (``aggregate.group_entry``) has ``label``, ``run`` (its first run), ``runs``,
 ``method``, ``checkpoint``, ``geometry``, ``objective``, ``restrict_to_task``, ``prior``,
@@ -42,6 +42,7 @@ from geoworld_cli.evaluation.aggregate import (
     setting_columns,
 )
 from geoworld_cli.evaluation.bootstrap import LEVEL, RESAMPLES, SEED, compare_tables
+from geoworld_cli.evaluation.bounds import table_bounds
 from geoworld_cli.evaluation.gather import (
     CHECKPOINT_NAMES,
     GEOMETRY_NAMES,
@@ -195,4 +196,5 @@ def build_report(
         "bootstrap": {"resamples": resamples, "seed": bootstrap_seed, "level": LEVEL},
         "rows": entries,
         "comparisons": comparisons,
+        "bounds": table_bounds(groups, entries, horizons),
     }

@@ -22,7 +22,7 @@ PERFORMANCE_FIELDS = ("max_batch", "device", "sharing", "episode_block")
 
 
 #: Split labels that appear in stage names (a tag may not be one of them).
-SPLIT_WORDS = ("train", "val", "test")
+SPLIT_WORDS = ("train", "val", "test", "novel")
 
 #: Longest plan accepted (the episode tables and every model are far shorter).
 MAX_HORIZON = 256
@@ -78,8 +78,10 @@ class PlanConfig:
     )
     split: str = setting(
         "test",
-        "Episodes to plan: test (the default), or val = the training videos that sft and grl "
-        "held out (choose every setting on val; plan test once, at the end).",
+        "Episodes to plan: test (the default), val = the training videos that sft and grl "
+        "held out (choose every setting on val; plan test once, at the end), or novel = the "
+        "test episodes whose true (start, goal) state pair no training episode has "
+        "(synthetic worlds: novel compositions).",
     )
     seed: int = setting(0, "Seed of CEM and random.")
     val_fraction: float = setting(0.1, "With --split val: the training stages' value.")

@@ -4,6 +4,10 @@ Task restriction: the candidate actions of an episode are the step classes annot
 training video of its task (the task's step list, not the test labels of that episode).
 Split ``val``: the held-out training videos of the checkpoint's training (``training/data.py``
 ``validation_view``), checked against what the checkpoint recorded.
+Split ``novel`` (synthetic worlds): the *novel-composition* test episodes, those whose (true
+start state, true goal state) pair occurs in no training episode of the same horizon. There
+copying a training episode (retrieval) or decoding a memorised (start, goal) -> steps map
+cannot succeed by recall; a model of the dynamics can.
 """
 
 from __future__ import annotations
@@ -57,10 +61,48 @@ def validation_dataset(ds, cfg, checkpoint: Path | None):
     return view
 
 
+#: The split label of the novel-composition test episodes.
+NOVEL_SPLIT = "novel"
+
+
 def episodes_for(store, ds, horizon: int, convention: str, split: str) -> tuple[list, int]:
-    """The split's episodes whose features are all present, and how many were dropped."""
+    """The split's episodes whose features are all present, and how many were dropped
+    (``novel``: the test episodes of :func:`novel_episodes`; those not novel are not counted
+    as dropped)."""
     from geoworld_cli.data.episodes import build_episodes
 
+    if split == NOVEL_SPLIT:
+        test, dropped = episodes_for(store, ds, horizon, convention, "test")
+        train = build_episodes(ds, horizon, convention=convention, split="train")
+        return novel_episodes(ds, test, train), dropped
     candidates = build_episodes(ds, horizon, convention=convention, split=split)
     kept = store.available(candidates)
     return list(kept), len(candidates) - len(kept)
+
+
+def world_folder(ds) -> Path:
+    """The dataset folder (where a synthetic dataset keeps world.json and states.json)."""
+    root = Path(ds.root)
+    return root.parent if root.is_file() else root
+
+
+def true_endpoints(world, episode) -> tuple:
+    """(true start state, true goal state) of an episode of a synthetic world."""
+    states = world.boundary_states(episode.video_id)
+    return states[episode.segment_indices[0]], states[episode.segment_indices[-1] + 1]
+
+
+def novel_episodes(ds, test: list, train: list) -> list:
+    """The ``test`` episodes whose true (start, goal) pair is no ``train`` episode's.
+
+    ConfigError for a dataset without true states (only synthetic worlds record them)."""
+    from geoworld_cli.world.world import WORLD_FILE, World
+
+    if ds.name != "synthetic" or not (world_folder(ds) / WORLD_FILE).is_file():
+        raise ConfigError(
+            f"split '{NOVEL_SPLIT}' needs the true states of a synthetic world (its "
+            f"{WORLD_FILE}); the dataset is {ds.name!r} at {ds.root}"
+        )
+    world = World.load(world_folder(ds))
+    seen = {true_endpoints(world, e) for e in train}
+    return [e for e in test if true_endpoints(world, e) not in seen]

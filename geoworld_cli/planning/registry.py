@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.planning.episodes import world_folder
 from geoworld_cli.run.artifacts import DATASET_TABLE_FILE
 
 
@@ -180,12 +181,6 @@ def finish_retrieval(planner, extra: dict[str, Any]) -> dict[str, Any]:
         ids = planner.train_ids
         extra["retrieved"] = [ids[i] for i in extra["retrieved"].tolist()]
     return {}
-
-
-def world_folder(ds) -> Path:
-    """The dataset folder (where a synthetic dataset keeps world.json and states.json)."""
-    root = Path(ds.root)
-    return root.parent if root.is_file() else root
 
 
 def oracle_inputs(extract_dir: Path) -> dict[str, Path]:

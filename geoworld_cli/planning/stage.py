@@ -45,10 +45,20 @@ from torch import Tensor
 from geoworld_cli.device import resolve_device
 from geoworld_cli.errors import DataError
 from geoworld_cli.planning.config import PERFORMANCE_FIELDS, PlanConfig
-from geoworld_cli.planning.episodes import episodes_for, task_vocabulary, validation_dataset
+from geoworld_cli.planning.episodes import (
+    NOVEL_SPLIT,
+    episodes_for,
+    task_vocabulary,
+    validation_dataset,
+)
 from geoworld_cli.planning.models import ModelStates, check_model, load_model
 from geoworld_cli.planning.plans_file import read_plans, write_plans
-from geoworld_cli.planning.registry import PlannerContext, PlannerSpec, planner_spec
+from geoworld_cli.planning.registry import (
+    PlannerContext,
+    PlannerSpec,
+    oracle_inputs,
+    planner_spec,
+)
 from geoworld_cli.planning.types import Plans, task_mask, terminal_energy
 from geoworld_cli.run import RunDir, atomic_write_json, execute_stage
 from geoworld_cli.run.artifacts import PLANS_FILE, SUMMARY_FILE, checkpoint_path
@@ -95,6 +105,8 @@ def run_plan(
         inputs["checkpoint"] = checkpoint_path(run, cfg.checkpoint, required=True)
     if spec.inputs is not None:
         inputs.update(spec.inputs(extract_dir))
+    if cfg.split == NOVEL_SPLIT:  # which episodes are novel is read off the true world
+        inputs.update(oracle_inputs(extract_dir))
     sets = []
     for h in cfg.horizons:
         key = cfg.stage_key(h)

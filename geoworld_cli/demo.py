@@ -41,7 +41,9 @@ from geoworld_cli.run.artifacts import RESULTS_MD_FILE, SUMMARY_FILE
 __all__ = ["PRESETS", "PRIOR_GRID", "PRIOR_PROPOSALS", "Budget", "DemoConfig", "run_demo"]
 
 GEOMETRIES = ("hyperbolic", "euclidean")
-BASELINES = ("random", "retrieval", "oracle")
+#: Planners without a world model (the strongest of them is the table's "best model-free"),
+#: then the true world: the task oracle (ties by id) and the ceiling (ties by the step prior).
+BASELINES = ("random", "retrieval", "chain", "endpoints", "sequence", "oracle", "ceiling")
 
 
 @dataclass
@@ -86,6 +88,11 @@ class DemoConfig:
     samples: int | None = setting(None, "CEM samples N (default: preset's).")
     elites: int | None = setting(None, "CEM elites K (default: preset's).")
     iterations: int | None = setting(None, "CEM iterations I (default: preset's).")
+    order_marks: int | None = setting(
+        None,
+        "Order marks of the demo's world (geoworld synth --order-marks; 0 = order hidden, "
+        "the world of releases before; default: the preset's).",
+    )
     model_preset: Literal["tiny", "small", "base"] | None = setting(
         None, "Model size of sft (default: preset's).", cli=False
     )
@@ -233,12 +240,16 @@ def run_demo(
         extract_cfg = build_config(ExtractConfig, extract_values, source="demo")
         step("extract", base.root, lambda: run_extract(base, extract_cfg, force=force))
         for split in ("val", "test"):
-            for method in BASELINES:
-                values = {"method": method, "checkpoint": "none", "horizons": horizons}
+            for name in BASELINES:
+                oracle = name in ("oracle", "ceiling")
+                values = {"method": "oracle" if oracle else name, "checkpoint": "none"}
+                values["horizons"] = horizons
+                if name == "ceiling":
+                    values["oracle_ties"] = "prior"
                 # The unrestricted oracle search grows as A^T over world states (100 s at
                 # T = 5..6 on the demo world); within the task's steps it takes seconds.
-                values.update(seed=cfg.seed, split=split, restrict_to_task=method == "oracle")
-                plan(base, f"plan {method} {split}", values)
+                values.update(seed=cfg.seed, split=split, restrict_to_task=oracle)
+                plan(base, f"plan {name} {split}", values)
         for (geometry, seed), run in model_runs.items():
             common = {"seed": seed, "device": "cpu", "objective": cfg.objective}
             sft_values = {**tables["sft"], "geometry": geometry, **common}

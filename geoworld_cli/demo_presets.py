@@ -68,6 +68,9 @@ class Budget:
         if cfg.horizons:
             given["horizons"] = tuple(cfg.horizons)
             given["energy_horizons"] = ()
+        if cfg.order_marks is not None:
+            kept = tuple((k, v) for k, v in self.synth if k != "order_marks")
+            given["synth"] = (*kept, ("order_marks", cfg.order_marks))
         return dataclasses.replace(self, **given)
 
     def pure_horizons(self) -> list[int]:

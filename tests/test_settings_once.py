@@ -63,6 +63,7 @@ ADDED_SINCE = {
         "sequence_hidden": 256,
     },
     "SynthConfig": {"order_marks": 0},
+    "DemoConfig": {"order_marks": None},
 }
 
 
@@ -248,12 +249,13 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
 #: prior rows got the prior's proposals (prior_proposals 0.9; the pure-energy rows unchanged),
 #: and when the demo preset stopped planning pure-energy val episodes (they chose nothing), and
 #: when the benchmark was sized for under an hour (SFT 400 + GRL 300, no SFT or val pure rows,
-#: pure energy at T = 3, 4 with and without the prior's proposals).
+#: pure energy at T = 3, 4 with and without the prior's proposals), and when every preset
+#: gained the model-free planners (chain, endpoints, sequence) and the true-world ceiling.
 DEMO_STAGE_HASHES = {
-    "test": "2f3610c72f4cedf2",
-    "demo": "7efa513c7b0bb371",
-    "benchmark": "731e1cb9647ec415",
-    "demo-options": "f09944090ed72cca",
+    "test": "ff91aa50adfd6839",
+    "demo": "aaefa25366781001",
+    "benchmark": "932c1b8aac43836f",
+    "demo-options": "7c4aa23d3f03d8e0",
 }
 
 

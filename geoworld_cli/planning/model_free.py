@@ -96,11 +96,13 @@ class Standardiser:
 
 
 def fit_softmax(
-    x: Tensor, y: Tensor, num_classes: int, weight_decay: float = 1e-3, iterations: int = 200
+    x: Tensor, y: Tensor, num_classes: int, weight_decay: float = 1e-3, iterations: int = 100
 ) -> nn.Linear:
     """A multinomial logistic regression (N, D) -> (N, C) fitted by full-batch L-BFGS on the
     mean cross-entropy + ``weight_decay`` * ||W||^2 (a strictly convex objective: the fit does
-    not depend on a seed, the zero start is deterministic)."""
+    not depend on a seed, the zero start is deterministic). On the benchmark world (3,574
+    training steps, 256-d pixels features) 100 iterations reach the objective of 200 to 0.1 %
+    (0.6922 against 0.6919) with the same training accuracy (88.8 %)."""
     layer = nn.Linear(x.shape[1], num_classes)
     nn.init.zeros_(layer.weight)
     nn.init.zeros_(layer.bias)

@@ -235,16 +235,26 @@ def build_chain(ctx: PlannerContext):
     return ChainPlanner(prior.start.log(), prior.transition.log(), ctx.mask)
 
 
+#: Endpoint classifiers fitted in this process, by what they are fitted on (the fit does not
+#: depend on the horizon, so one plan command fits them once for all its horizons).
+_ENDPOINT_FITS: dict[tuple, tuple] = {}
+
+
 def build_endpoints(ctx: PlannerContext):
     from geoworld_cli.planning.model_free import EndpointPlanner, Standardiser, fit_softmax
 
     # every training step once: its pre clip starts it, its post clip ends it
     steps = training_episodes(ctx, 1, "endpoints")
-    x = torch.from_numpy(ctx.store.episode_states(steps))  # (N, 2, D)
-    y = torch.tensor([e.actions[0] for e in steps], dtype=torch.int64)
-    standardise = Standardiser.fit(x.reshape(-1, x.shape[-1]))
-    first = fit_softmax(standardise(x[:, 0]), y, ctx.num_actions)
-    last = fit_softmax(standardise(x[:, 1]), y, ctx.num_actions)
+    key = (str(ctx.store.root), ctx.num_actions, tuple(e.episode_id for e in steps))
+    if key not in _ENDPOINT_FITS:
+        x = torch.from_numpy(ctx.store.episode_states(steps))  # (N, 2, D)
+        y = torch.tensor([e.actions[0] for e in steps], dtype=torch.int64)
+        standardise = Standardiser.fit(x.reshape(-1, x.shape[-1]))
+        first = fit_softmax(standardise(x[:, 0]), y, ctx.num_actions)
+        last = fit_softmax(standardise(x[:, 1]), y, ctx.num_actions)
+        _ENDPOINT_FITS.clear()  # keep one fit: a process plans one extract at a time
+        _ENDPOINT_FITS[key] = (first, last, standardise)
+    first, last, standardise = _ENDPOINT_FITS[key]
     prior = fitted_prior(ctx)
     ctx.info["classifier_train_steps"] = len(steps)
     return EndpointPlanner(

@@ -28,6 +28,7 @@ reason; the extract records it in ``failures.parquet`` and goes on.
 from __future__ import annotations
 
 import io
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,10 +175,19 @@ def _read_npy(fp: io.BytesIO) -> tuple[Any, bool]:
     start = fp.tell()
     version = npf.read_magic(fp)
     if version == (1, 0):
-        _, _, dtype = npf.read_array_header_1_0(fp)
+        shape, _, dtype = npf.read_array_header_1_0(fp)
     else:
-        _, _, dtype = npf.read_array_header_2_0(fp)
+        shape, _, dtype = npf.read_array_header_2_0(fp)
     if not dtype.hasobject:
+        # numpy allocates the declared shape before it reads the data: bound it by the bytes
+        # that follow the header
+        declared = math.prod(shape) * dtype.itemsize
+        left = len(fp.getbuffer()) - fp.tell()
+        if declared > left:
+            raise FeatureFileError(
+                f"the .npy header declares {_shape_text(shape)} {dtype} ({declared:,} bytes), "
+                f"the file holds {left:,} bytes of data"
+            )
         fp.seek(start)
         return npf.read_array(fp, allow_pickle=False), False
     obj = safe_load(fp)  # numpy writes object arrays as one pickle after the header
@@ -233,6 +243,11 @@ def _check_format(path: Path, fmt: str, kind: str, container: str, array: Any) -
             f"{path}: features are {shape[1]}-d, the {fmt} format has {want}-d vectors "
             "(use --features-format generic for other features)"
         )
+
+
+def _shape_text(shape: tuple) -> str:
+    text = str(tuple(shape))
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _short(e: BaseException, limit: int = 200) -> str:

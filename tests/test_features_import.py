@@ -487,3 +487,105 @@ def test_real_crosstask_episode_lists_equal_pdpp_rule(tmp_path, shared_data):
             assert obs[-1][1] == max(2, ends[-1]) - 2
         assert got == [(v, [tuple(r) for r in w]) for v, w in want]
         assert len(got) > 2000
+
+
+# ------------------------------------------------------------- hostile Parquet tables (row 7)
+def table_of(vids=("v_a1", "vb"), dim: int = 4, **columns) -> pa.Table:
+    """A valid (video_id, second, feature) table of ``vids``; ``columns`` replace columns."""
+    rows = [(v, s, row.tolist()) for v in vids for s, row in enumerate(rows_of(v, dim))]
+    data = {
+        "video_id": pa.array([r[0] for r in rows]),
+        "second": pa.array([r[1] for r in rows], pa.int64()),
+        "feature": pa.array([r[2] for r in rows], pa.list_(pa.float32())),
+    }
+    for name, make in columns.items():
+        data[name] = make(data[name])
+    return pa.table(data)
+
+
+def with_value(column: pa.Array, row: int, value, typ=None) -> pa.Array:
+    values = column.to_pylist()
+    values[row] = value
+    return pa.array(values, typ or column.type)
+
+
+def test_null_and_nan_cells_are_failure_rows(tmp_path, data_root):
+    n_a1 = VIDEOS["v_a1"][1]  # rows 0..n_a1-1 are v_a1's, then vb's
+    cases = {
+        "null_second": dict(second=lambda c: with_value(c, 2, None)),
+        "nan_second": dict(second=lambda c: with_value(c, 2, math.nan, pa.float64())),
+        "null_feature": dict(feature=lambda c: with_value(c, 1, None)),
+        "null_in_list": dict(feature=lambda c: with_value(c, 3, [1.0, None, 2.0, 3.0])),
+    }
+    want = {
+        "null_second": "1 row(s) with a null or NaN second",
+        "nan_second": "1 row(s) with a null or NaN second",
+        "null_feature": "1 row(s) with a null feature list",
+        "null_in_list": "NaN or inf (first: second 3)",
+    }
+    for name, columns in cases.items():
+        path = tmp_path / f"{name}.parquet"
+        pq.write_table(table_of(**columns), path)
+        run_extract(RunDir(tmp_path / name), config(data_root, path))
+        store = FeatureStore.open(tmp_path / name / "extract")
+        fails = store.failed_videos
+        assert want[name] in fails["v_a1"], (name, fails)
+        assert "vb" not in fails and {k[0] for k in store.keys} == {"vb"}, name
+    assert n_a1 > 3
+
+
+@pytest.mark.parametrize(
+    ("column", "make", "expected"),
+    [
+        (
+            "feature",
+            lambda c: pa.array(["x"] * len(c)),
+            "column feature: is string, expected a list",
+        ),
+        (
+            "feature",
+            lambda c: pa.array([1.0] * len(c)),
+            "column feature: is double, expected a list",
+        ),
+        ("feature", lambda c: pa.array([["a"]] * len(c)), "feature: is list<element: string>"),
+        (
+            "second",
+            lambda c: pa.array(["0"] * len(c)),
+            "column second: is string, expected integers",
+        ),
+        (
+            "video_id",
+            lambda c: pa.array([1.5] * len(c)),
+            "column video_id: is double, expected strings",
+        ),
+    ],
+)
+def test_wrong_column_types_are_one_error_naming_the_file(
+    tmp_path, data_root, column, make, expected
+):
+    path = tmp_path / "t.parquet"
+    pq.write_table(table_of(**{column: make}), path)
+    args = ["extract", "--run", str(tmp_path / "run"), "--dataset", "crosstask"]
+    args += ["--data-root", str(data_root), "--split", "none", "--encoder", "precomputed"]
+    r = CliRunner().invoke(app, [*args, "--features-dir", str(path)])
+    assert r.exit_code == 2, r.output
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {path}:"), r.output
+    assert expected in lines[0]
+    assert "Traceback" not in r.output
+    assert not (tmp_path / "run" / "extract" / "info.json").exists()
+
+
+def test_dictionary_encoded_video_ids_are_read(tmp_path, data_root):
+    plain = tmp_path / "plain.parquet"
+    pq.write_table(table_of(dim=8), plain)
+    cat = tmp_path / "cat.parquet"  # how pandas writes a category column
+    pq.write_table(table_of(dim=8, video_id=lambda c: c.dictionary_encode()), cat)
+    assert pa.types.is_dictionary(pq.read_schema(cat).field("video_id").type)
+    stores = []
+    for path in (plain, cat):
+        run_extract(RunDir(tmp_path / path.stem), config(data_root, path))
+        stores.append(FeatureStore.open(tmp_path / path.stem / "extract"))
+    assert {k[0] for k in stores[1].keys} == {"v_a1", "vb"}
+    assert stores[1].keys == stores[0].keys
+    np.testing.assert_array_equal(stores[1].features, stores[0].features)

@@ -118,8 +118,9 @@ class TableSource:
             raise DataError(
                 self.path, None, f"missing column(s) {missing}; expected {list(TABLE_COLUMNS)}"
             )
+        check_table_schema(self.path, schema)
         wanted = set(video_ids)
-        present = {str(v) for v in ids.unique().to_pylist()}
+        present = {v for v in _ids_as_strings(ids).unique().to_pylist() if v is not None}
         self.files = {v: self.path for v in present & wanted}
         self._arrays: dict[str, np.ndarray | str] | None = None
 
@@ -142,6 +143,42 @@ class TableSource:
         )
 
 
+def check_table_schema(path: Path, schema) -> None:
+    """DataError naming the column when a column of the table has a type it cannot hold."""
+    import pyarrow as pa
+
+    def kind(t) -> str:
+        if pa.types.is_dictionary(t):
+            t = t.value_type
+        if pa.types.is_string(t) or pa.types.is_large_string(t):
+            return "string"
+        if pa.types.is_integer(t):
+            return "integer"
+        if pa.types.is_floating(t):
+            return "float"
+        if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+            return "list" if kind(t.value_type) in ("integer", "float") else "other"
+        return "other"
+
+    want = {
+        "video_id": (("string", "integer"), "strings"),
+        "second": (("integer", "float"), "integers (the 0-based second)"),
+        "feature": (("list",), "a list of numbers per row"),
+    }
+    for column, (kinds, text) in want.items():
+        typ = schema.field(column).type
+        if kind(typ) not in kinds:
+            raise DataError(path, f"column {column}", f"is {typ}, expected {text}")
+
+
+def _ids_as_strings(ids):
+    """The video_id column as strings (it may be dictionary-encoded, e.g. a pandas category, or
+    integers)."""
+    import pyarrow as pa
+
+    return ids.cast(pa.string())
+
+
 def _load_table(path: Path, wanted: set[str]) -> dict[str, np.ndarray | str]:
     """Video id -> (seconds, D) array, or the reason its rows are unusable."""
     import pyarrow as pa
@@ -149,15 +186,19 @@ def _load_table(path: Path, wanted: set[str]) -> dict[str, np.ndarray | str]:
     import pyarrow.parquet as pq
 
     table = pq.read_table(path, columns=list(TABLE_COLUMNS))
+    table = table.set_column(0, "video_id", _ids_as_strings(table.column("video_id")))
     table = table.filter(pc.is_in(table.column("video_id"), value_set=pa.array(sorted(wanted))))
     table = table.sort_by([("video_id", "ascending"), ("second", "ascending")])
     vids = np.asarray(table.column("video_id").to_pylist(), dtype=object)
-    seconds = table.column("second").to_numpy(zero_copy_only=False)
+    # as float64: a null second reads as NaN (refused below with the video's other faults)
+    seconds = table.column("second").cast(pa.float64()).to_numpy(zero_copy_only=False)
     feats = table.column("feature").combine_chunks()
+    null_rows = feats.is_null().to_numpy(zero_copy_only=False)
     if pa.types.is_fixed_size_list(feats.type):
         lengths = np.full(len(feats), feats.type.list_size)
     else:
-        lengths = pc.list_value_length(feats).to_numpy(zero_copy_only=False)
+        lengths = pc.list_value_length(feats).fill_null(0).to_numpy(zero_copy_only=False)
+    lengths = np.where(null_rows, 0, lengths).astype(np.int64)
     flat = feats.flatten().to_numpy(zero_copy_only=False)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     out: dict[str, np.ndarray | str] = {}
@@ -167,6 +208,14 @@ def _load_table(path: Path, wanted: set[str]) -> dict[str, np.ndarray | str]:
             continue
         vid = str(vids[a])
         secs = seconds[a:b]
+        bad = int(np.count_nonzero(~np.isfinite(secs)))
+        if bad:
+            out[vid] = f"{bad} row(s) with a null or NaN second"
+            continue
+        nulls = int(np.count_nonzero(null_rows[a:b]))
+        if nulls:
+            out[vid] = f"{nulls} row(s) with a null feature list"
+            continue
         if not np.array_equal(secs, np.arange(b - a)):
             out[vid] = f"rows cover seconds {_span(secs)}, expected each of 0..{b - a - 1} once"
             continue
@@ -181,7 +230,7 @@ def _load_table(path: Path, wanted: set[str]) -> dict[str, np.ndarray | str]:
 def _span(secs: np.ndarray) -> str:
     uniq = np.unique(secs)
     dup = len(secs) - len(uniq)
-    text = f"{int(secs.min())}..{int(secs.max())}"
+    text = f"{secs.min():g}..{secs.max():g}"
     return text + (f" with {dup} repeated" if dup else "")
 
 

@@ -5,6 +5,23 @@ Anything else that escapes a stage is a bug or an environment failure and keeps 
 
 from __future__ import annotations
 
+_ESCAPES = {"\n": "\\n", "\r": "\\r", "\t": "\\t"}
+
+
+def one_line(text: str) -> str:
+    """``text`` with every character that is not printable (newlines, tabs, escape sequences,
+    undecodable bytes of a file name) written as its Python escape, so a message stays one line
+    whatever the names in it hold."""
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch.isprintable() or ch == " ":
+            out.append(ch)
+        else:
+            out.append(_ESCAPES.get(ch) or ascii(ch)[1:-1])
+    return "".join(out)
+
 
 class GeoWorldError(Exception):
     """A user-facing error: bad input, bad config, missing file. Message is one line."""

@@ -589,3 +589,24 @@ def test_dictionary_encoded_video_ids_are_read(tmp_path, data_root):
     assert {k[0] for k in stores[1].keys} == {"v_a1", "vb"}
     assert stores[1].keys == stores[0].keys
     np.testing.assert_array_equal(stores[1].features, stores[0].features)
+
+
+def test_a_newline_in_a_file_name_gives_one_line(tmp_path, data_root):
+    """Row 8: control characters of names are escaped in errors and failure reasons."""
+    feats = tmp_path / "fe\nats"
+    feats.mkdir()
+    (feats / "x\n_v_a1.npy").write_bytes(b"garbage, not numpy")
+    args = ["extract", "--run", str(tmp_path / "run"), "--dataset", "crosstask"]
+    args += ["--data-root", str(data_root), "--split", "none", "--encoder", "precomputed"]
+    runner = CliRunner()
+    for where in (feats, tmp_path / "no\nsuch"):
+        r = runner.invoke(app, [*args, "--features-dir", str(where)])
+        assert r.exit_code == 2, r.output
+        lines = [line for line in r.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: "), r.output
+        assert str(where).replace("\n", "\\n") in lines[0]
+    np.save(feats / "vb.npy", rows_of("vb", 8))
+    r = runner.invoke(app, [*args, "--features-dir", str(feats)])
+    assert r.exit_code == 0, r.output
+    fails = FeatureStore.open(tmp_path / "run" / "extract").failed_videos
+    assert "x\\n_v_a1.npy: not a NumPy" in fails["v_a1"] and "\n" not in fails["v_a1"]

@@ -120,9 +120,14 @@ def handle_errors(fn: F) -> F:
 
 
 def print_error(message: str) -> None:
-    """``error: <message>`` on stderr, the message printed literally (brackets stay as typed)."""
+    """``error: <message>`` on stderr, one line, printed literally (brackets stay as typed;
+    newlines and other control characters, e.g. in a file name, are written as escapes)."""
+    from geoworld_cli.errors import one_line
+
     err_console.print(
-        Text.assemble(("error:", "bold red"), " ", message), highlight=False, soft_wrap=True
+        Text.assemble(("error:", "bold red"), " ", one_line(message)),
+        highlight=False,
+        soft_wrap=True,
     )
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from geoworld_cli.data.feature_rows import append_observation, empty_columns, video_record
 from geoworld_cli.data.splits import is_coin_layout
 from geoworld_cli.data.types import ProcedureDataset, Video
-from geoworld_cli.errors import DataError
+from geoworld_cli.errors import DataError, one_line
 from geoworld_cli.features_import.observations import pdpp_drop_reason, plan_video, pool
 from geoworld_cli.features_import.readers import FORMAT_DIM, FeatureFileError, VideoFeatures
 from geoworld_cli.features_import.sources import TableSource, open_source
@@ -172,10 +172,10 @@ def _video(v: Video, part: int, got, source, dim: int, window: int, pooling: str
     length = int(arr.shape[0])
     rec.update(backend=got.source, frames=length, fps=1.0, duration=float(length))
     if arr.shape[1] != dim:
-        reason = f"{path}: features are {arr.shape[1]}-d, this import's are {dim}-d"
+        reason = one_line(f"{path}: features are {arr.shape[1]}-d, this import's are {dim}-d")
         return {**rec, "status": "failed", "reason": reason}, [], None
     if length < window:
-        reason = (
+        reason = one_line(
             f"{path}: {length} second(s) of features, fewer than the {window} an observation "
             "takes (--feature-window)"
         )

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from geoworld_cli.errors import one_line
 from geoworld_cli.features_import.safe_pickle import UnsafePickle, safe_load
 
 FORMATS = ("auto", "crosstask", "s3d", "generic")
@@ -53,7 +54,11 @@ PICKLE_FIRST = (b"\x80", b"(", b"}", b"]", b"d")
 
 
 class FeatureFileError(Exception):
-    """One video's feature file cannot be used (the message is the one-line reason)."""
+    """One video's feature file cannot be used (the message is the one-line reason: control
+    characters of file names in it are escaped)."""
+
+    def __init__(self, message: str):
+        super().__init__(one_line(str(message)))
 
 
 @dataclass(frozen=True)

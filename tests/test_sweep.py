@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 import tomllib
 from pathlib import Path
 
@@ -116,3 +117,108 @@ def test_lambda_sweep_two_seeds_gives_one_table_with_a_lambda_column(tmp_path, b
     assert "up to date" in res.output and "results.md" in res.output
     md = (root / "eval" / "results.md").read_text()  # the terminal table wraps with the width
     assert "sft.lam" in md and "GeoWorld SFT (paper) [sft.lam=0.25]" in md
+
+
+# ------------------------------------------------------- hostile recipes and values (issue 24)
+def sweep_cli(tmp_path: Path, recipe_text: str | None, *extra: str):
+    """Run ``geoworld sweep`` (recipe written to tmp_path/r.toml when given); the result and the
+    non-empty output lines."""
+    args = ["sweep"]
+    if recipe_text is not None:
+        (tmp_path / "r.toml").write_text(recipe_text)
+        args += ["--recipe", str(tmp_path / "r.toml")]
+    res = runner.invoke(app, [*args, *extra])
+    return res, [line for line in res.output.splitlines() if line.strip()]
+
+
+def assert_one_line_error(res, lines, *needles: str) -> None:
+    assert res.exit_code == 2, res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@pytest.mark.parametrize(
+    ("sweep_table", "needle"),
+    [
+        ("root = 5", "root = 5; expected a folder path"),
+        ('root = "R"\nfrom = 5', "from = 5; expected a folder path"),
+        ('root = "R"\ngrid = 5', "grid = 5; expected a table"),
+        ('root = "R"\nstages = 5\nseeds = 2', "stages = 5; expected a list of stage names"),
+        ('root = "R"\nseeds = 3.5', "seeds = 3.5; expected a count"),
+        ('root = "R"\nseeds = 2\njobs = "x"', "jobs = 'x'; expected an integer in [1, 256]"),
+        ('root = "R"\nseeds = true', "seeds = True; expected a count"),
+        ('root = "R"\nvariants = 5', "variants = 5; expected [[sweep.variants]]"),
+    ],
+)
+def test_wrong_recipe_types_are_one_line(tmp_path, monkeypatch, sweep_table, needle):
+    monkeypatch.chdir(tmp_path)
+    res, lines = sweep_cli(tmp_path, "[sweep]\n" + sweep_table + "\n", "--dry-run")
+    assert_one_line_error(res, lines, needle)
+    assert not (tmp_path / "R").exists()
+
+
+def test_root_that_is_a_file_is_one_line(tmp_path):
+    (tmp_path / "f").write_text("user file")
+    res, lines = sweep_cli(tmp_path, None, "--root", str(tmp_path / "f"), "--seeds", "2")
+    assert_one_line_error(res, lines, "is a file")
+    assert (tmp_path / "f").read_text() == "user file"
+
+
+@pytest.mark.parametrize(
+    ("recipe_extra", "sets", "needle"),
+    [
+        ("", ["sft.lam=0.5,abc"], "[sft] key 'lam': got 'abc', expected a number"),
+        ("", ["sft.lam=0.5,nan"], "[sft] key 'lam': got nan, expected a finite number"),
+        ("", ["plan.horizons=[3],[0]"], "[plan]: invalid horizon = 0"),
+        ("", ["sft.seed=0,100000000000000000000"], "[sft]: invalid seed = 1000000"),
+        ("not_a_key = 1\n", ["sft.lam=0.5"], "[sft]: unknown key 'not_a_key'"),
+    ],
+)
+def test_values_are_checked_before_anything_is_written(tmp_path, recipe_extra, sets, needle):
+    root = tmp_path / "root"
+    src = tmp_path / "src"
+    src.mkdir()
+    for dry in ([], ["--dry-run"]):
+        args = ["--root", str(root), "--from", str(src), *dry]
+        for s in sets:
+            args += ["--set", s]
+        res, lines = sweep_cli(tmp_path, RECIPE.replace("[sft]\n", "[sft]\n" + recipe_extra), *args)
+        assert_one_line_error(res, lines, needle)
+        assert not root.exists(), dry  # no run folder written, no model trained
+    assert sorted(p.name for p in src.iterdir()) == []
+
+
+def test_seed_lists_are_bounded(tmp_path):
+    res, lines = sweep_cli(
+        tmp_path, "[sweep]\nseeds = [0, 100000000000000000000]\n", "--root", str(tmp_path / "r")
+    )
+    assert_one_line_error(res, lines, "expected a count in [1, 1000] or a non-empty list")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_huge_grid_is_refused_at_once(tmp_path):
+    keys = ["lr", "lam", "weight_decay", "batch_size", "max_steps", "window", "seed", "log_every"]
+    grid = "\n".join(f'"sft.{k}" = [{", ".join(str(i + 1) for i in range(14))}]' for k in keys)
+    start = time.monotonic()
+    res, lines = sweep_cli(tmp_path, f"[sweep.grid]\n{grid}\n", "--root", str(tmp_path / "r"))
+    assert_one_line_error(res, lines, "expands to 1,475,789,056 runs; at most 10,000")
+    assert time.monotonic() - start < 10 and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name", ["../../x", "/abs/x", "a/b", ".hidden", "", "a\nb", 5])
+def test_variant_names_cannot_leave_the_root(tmp_path, name):
+    recipe = f"[sweep]\nseeds = 1\n\n[[sweep.variants]]\nname = {json.dumps(name)}\n"
+    recipe += '"sft.lam" = 0.5\n'
+    res, lines = sweep_cli(tmp_path, recipe, "--root", str(tmp_path / "root"), "--dry-run")
+    assert_one_line_error(res, lines, "[[sweep.variants]] #1: name = ", "expected a plain name")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.toml"]
+
+
+def test_plain_variant_names_still_expand(tmp_path):
+    recipe = '[sweep]\nseeds = 1\n\n[[sweep.variants]]\nname = "no-prior_2.b"\n"sft.lam" = 0.5\n'
+    res, _ = sweep_cli(tmp_path, recipe, "--root", str(tmp_path / "root"), "--dry-run", "--json")
+    assert res.exit_code == 0, res.output
+    assert [r["name"] for r in json.loads(res.stdout)["runs"]] == ["no-prior_2.b-seed0"]
+    assert not (tmp_path / "root").exists()  # --dry-run writes nothing

@@ -134,7 +134,8 @@ def sweep(
     if spec.source is not None and not spec.source.is_dir():
         raise ConfigError(f"--from {spec.source}: no such run directory")
     points = spec.points()
-    spec.root.mkdir(parents=True, exist_ok=True)
+    # every value of every run is checked before anything is written (also for --dry-run)
+    spec.check_runs(points, str(recipe) if recipe else "sweep")
     plan = []
     for p in points:
         run = spec.root / p.name
@@ -149,6 +150,7 @@ def sweep(
                     console.print("geoworld " + " ".join(cmd), highlight=False, soft_wrap=True)
         return
 
+    spec.root.mkdir(parents=True, exist_ok=True)
     state_lock = threading.Lock()
     state: dict[str, Any] = {
         "root": str(spec.root),

@@ -133,8 +133,18 @@ class SweepSpec:
     stages: list[str] = field(default_factory=lambda: list(STAGES))
     recipe: dict[str, dict[str, Any]] = field(default_factory=dict)  # base [sft] [grl] [plan]
 
+    def size(self) -> int:
+        """How many runs the sweep expands to (grid × variants × seeds)."""
+        n = math.prod(len(v) for v in self.grid.values())
+        return n * max(1, len(self.variants)) * len(self.seeds)
+
     def points(self) -> list[Point]:
-        """The grid × variants × seeds, in a stable order."""
+        """The grid × variants × seeds, in a stable order (ConfigError beyond MAX_POINTS)."""
+        if self.size() > MAX_POINTS:
+            raise ConfigError(
+                f"sweep: the grid expands to {self.size():,} runs; at most {MAX_POINTS:,} "
+                "(grid values x variants x seeds)"
+            )
         keys = list(self.grid)
         variants = self.variants or [{}]
         out = []
@@ -166,6 +176,52 @@ class SweepSpec:
             tables["plan"]["checkpoint"] = "grl"
         return {s: t for s, t in tables.items() if t}
 
+    def check_runs(self, points: list[Point], source_name: str) -> None:
+        """Build every stage config of every run from its recipe, as the stage will (types,
+        ranges, unknown keys, seeds), and write its recipe text: ConfigError naming the run
+        before any folder is written or any stage runs."""
+        from geoworld_cli.config import build_config
+
+        seen: set[tuple[str, str]] = set()
+        for point in points:
+            tables = self.run_recipe(point)
+            where = f"{source_name} (run {point.name})"
+            for stage in self.stages:
+                values = dict(tables.get(stage, {}))
+                key = (stage, _without_seed(values))
+                if key in seen:
+                    continue
+                seen.add(key)
+                overrides: dict[str, Any] = {}
+                if stage == "plan":  # as `geoworld plan` reads its table (one method)
+                    method = values.pop("method", "cem")
+                    overrides["method"] = method
+                    if method not in ("cem", "exhaustive"):
+                        values.pop("checkpoint", None)
+                try:
+                    build_config(stage_class(stage), values, overrides, source=where, section=stage)
+                except ConfigError as e:  # a range check of validate(): name the run too
+                    if str(e).startswith(where):
+                        raise
+                    raise ConfigError(f"{where} [{stage}]: {e}") from None
+            toml_text(tables)  # and every value can be written to the run's recipe
+
+
+def _without_seed(values: dict[str, Any]) -> str:
+    """A table's identity for validation, a valid seed left out (runs differ by seed only)."""
+    from geoworld_cli.config import MAX_SEED
+
+    seed = values.get("seed")
+    if type(seed) is int and 0 <= seed <= MAX_SEED:
+        values = {k: v for k, v in values.items() if k != "seed"}
+    return repr(sorted(values.items()))
+
+
+#: Most runs one sweep may expand to (a grid of 10^9 points would exhaust memory listing them).
+MAX_POINTS = 10_000
+#: A variant's name names its runs' folders: a plain name, no separators, no leading dot.
+VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,99}")
+
 
 def _tag(value: Any) -> str:
     text = f"{value:g}" if isinstance(value, float) else str(value)
@@ -186,7 +242,12 @@ def spec_from(
     stages: list[str] | None,
 ) -> SweepSpec:
     """The sweep of a recipe's ``[sweep]`` table, updated by the command line."""
-    table = dict(recipe.get("sweep", {}))
+    from geoworld_cli.config import MAX_SEED
+
+    table = recipe.get("sweep", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source_name}: sweep = {_short(table)}; expected a [sweep] table")
+    table = dict(table)
     known = {"root", "from", "grid", "variants", "seeds", "stages", "jobs"}
     unknown = sorted(set(table) - known)
     if unknown:
@@ -194,11 +255,25 @@ def spec_from(
             f"{source_name} [sweep]: unknown key {unknown[0]!r}; expected "
             + ", ".join(sorted(known))
         )
+
+    def need(ok: bool, key: str, expected: str) -> None:
+        if not ok:
+            raise ConfigError(
+                f"{source_name} [sweep]: {key} = {_short(table[key])}; expected {expected}"
+            )
+
+    for key in ("root", "from"):
+        if key in table:
+            need(isinstance(table[key], str) and bool(table[key].strip()), key, "a folder path")
     root = root or (Path(table["root"]) if "root" in table else None)
     if root is None:
         raise ConfigError("sweep: give --root DIR (or root = ... in the recipe's [sweep])")
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"sweep: root {root} is a file; expected a folder for the sweep's runs")
     source = from_run or (Path(table["from"]) if "from" in table else None)
     grid: dict[str, list[Any]] = {}
+    if "grid" in table:
+        need(isinstance(table["grid"], dict), "grid", 'a table of "<stage>.<field>" = [values]')
     for key, values in dict(table.get("grid", {})).items():
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{source_name} [sweep.grid] {key}: expected a non-empty list")
@@ -207,24 +282,62 @@ def spec_from(
         key, values = parse_set(option)
         grid[key] = values
     variants = []
+    if "variants" in table:
+        need(isinstance(table["variants"], list), "variants", "[[sweep.variants]] tables")
     for i, v in enumerate(table.get("variants", [])):
         if not isinstance(v, dict):
             raise ConfigError(f"{source_name} [[sweep.variants]] #{i + 1}: expected a table")
+        name = v.get("name")
+        if name is not None and not (isinstance(name, str) and VARIANT_NAME.fullmatch(name)):
+            raise ConfigError(
+                f"{source_name} [[sweep.variants]] #{i + 1}: name = {_short(name)}; expected "
+                "a plain name of letters, digits, '.', '_', '+' and '-' (it names the runs' "
+                "folders under the sweep root)"
+            )
         variants.append({("name" if k == "name" else normalise_key(k)): x for k, x in v.items()})
     n = seeds if seeds is not None else table.get("seeds", 1)
-    if isinstance(n, int) and not 1 <= n <= MAX_SEEDS:
-        raise ConfigError(f"sweep: seeds = {n!r}; expected a count in [1, {MAX_SEEDS}]")
-    seed_list = list(range(n)) if isinstance(n, int) else list(n)
-    if not seed_list or not all(isinstance(s, int) and s >= 0 for s in seed_list):
-        raise ConfigError(f"sweep: seeds = {n!r}; expected a count >= 1 or a list of seeds")
+    if type(n) is int:
+        if not 1 <= n <= MAX_SEEDS:
+            raise ConfigError(f"sweep: seeds = {n!r}; expected a count in [1, {MAX_SEEDS}]")
+        seed_list = list(range(n))
+    elif isinstance(n, list) and n and all(type(s) is int and 0 <= s <= MAX_SEED for s in n):
+        seed_list = list(n)
+        if len(seed_list) > MAX_SEEDS:
+            raise ConfigError(f"sweep: {len(seed_list)} seeds; at most {MAX_SEEDS}")
+    else:
+        raise ConfigError(
+            f"sweep: seeds = {_short(n)}; expected a count in [1, {MAX_SEEDS}] or a non-empty "
+            f"list of seeds (integers in [0, {MAX_SEED}])"
+        )
+    if stages is None and "stages" in table:
+        need(
+            isinstance(table["stages"], list) and all(isinstance(x, str) for x in table["stages"]),
+            "stages",
+            'a list of stage names, e.g. ["sft", "plan"]',
+        )
     stage_list = list(stages or table.get("stages", STAGES))
     bad = [s for s in stage_list if s not in STAGES]
     if bad:
         raise ConfigError(f"sweep: stage {bad[0]!r}; expected some of sft, grl, plan")
+    if "jobs" in table:
+        jobs = table["jobs"]
+        need(type(jobs) is int and 1 <= jobs <= 256, "jobs", "an integer in [1, 256]")
     if not grid and not variants and len(seed_list) < 2:
         raise ConfigError("sweep: nothing to sweep; give --set, variants or --seeds N >= 2")
-    base = {s: dict(recipe.get(s, {})) for s in STAGES if s in recipe}
+    base = {}
+    for s in STAGES:
+        if s in recipe:
+            if not isinstance(recipe[s], dict):
+                raise ConfigError(
+                    f"{source_name}: {s} = {_short(recipe[s])}; expected a [{s}] table"
+                )
+            base[s] = dict(recipe[s])
     return SweepSpec(root, source, grid, variants, seed_list, stage_list, base)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def toml_value(value: Any) -> str:

@@ -95,3 +95,57 @@ def test_cli_training_writes_a_log_tensorboard_and_an_overlay(tmp_path, base_run
     assert _png_size(out / "curves-sft.png")[0] > 400
     res = runner.invoke(app, ["curves", "--run", str(tmp_path / "a"), "--stage", "grl"])
     assert res.exit_code == 2 and "no metrics.jsonl" in res.output
+
+
+# ---------------------------------------------------------- hostile metrics and --out (row 16)
+GOOD = '{"split": "train", "step": 2, "loss": 1.5, "lr": 0.001}\n'
+
+
+def run_with_metrics(tmp_path: Path, content: bytes):
+    """A run whose sft stage is recorded done with ``content`` as its metrics.jsonl."""
+    from geoworld_cli.run import RunDir, execute_stage
+
+    run = RunDir(tmp_path / "run")
+
+    def body(ctx):
+        (ctx.out / "metrics.jsonl").write_bytes(GOOD.encode())
+        return {}
+
+    execute_stage(run, "sft", {"hand-made": 1}, {}, body)
+    metrics = run.path("sft", "metrics.jsonl")
+    metrics.write_bytes(content)
+    return run.root, metrics
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        (b"", "no finite metric to plot"),
+        (b'{"split": "train", "step": 2, "loss": NaN, "lr": NaN}\n' * 3, "no finite metric"),
+        (
+            GOOD.encode() + b'{"split": "train", "step": 4, "lo\xffss": 1}\n',
+            "line 2: byte {ff}: not UTF-8",
+        ),
+        (GOOD.encode() + b"[" * 100_000 + b"]" * 100_000 + b"\n", "line 2: JSON nested too"),
+    ],
+)
+def test_damaged_metrics_are_one_line_naming_the_file(tmp_path, content, needle):
+    run, metrics = run_with_metrics(tmp_path, content)
+    res = runner.invoke(app, ["curves", "--run", str(run), "--stage", "sft"])
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2, res.output[-2000:]
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    assert len(lines) == 1 and lines[0].startswith(f"error: {metrics}"), lines
+    assert needle.format(ff=content.find(b"\xff")) in lines[0]
+
+
+def test_out_that_is_a_file_is_one_line(tmp_path):
+    run, _ = run_with_metrics(tmp_path, GOOD.encode())
+    (tmp_path / "taken").write_text("user file")
+    res = runner.invoke(app, ["curves", "--run", str(run), "--out", str(tmp_path / "taken")])
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and "is a file" in lines[0], res.output
+    assert (tmp_path / "taken").read_text() == "user file"
+    res = runner.invoke(app, ["curves", "--run", str(run), "--out", str(tmp_path / "pngs")])
+    assert res.exit_code == 0, res.output
+    assert _png_size(tmp_path / "pngs" / "curves-sft.png")[0] > 100

@@ -46,11 +46,25 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
     return [rec for _, rec in metrics_lines(path) if isinstance(rec.get("step"), int)]
 
 
+class NoFiniteMetrics(ValueError):
+    """Nothing to plot: no record holds a finite value (an empty or all-NaN metrics.jsonl)."""
+
+
 def metrics_lines(path: Path, strict: bool = False) -> list[tuple[int, dict[str, Any]]]:
     """(line number, object) of each JSON-object line of a ``metrics.jsonl``; blank lines are
-    skipped. Any other line is skipped too, or with ``strict`` a DataError naming its line."""
+    skipped. Any other line is skipped too (the last line may be cut by a kill), or with
+    ``strict`` a DataError naming its line. Damage no kill makes — bytes that are not UTF-8, a
+    line nested too deeply to parse — is a DataError naming the file in either mode."""
+    data = Path(path).read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise DataError(
+            path, f"line {line}", f"byte {e.start}: not UTF-8 text (a damaged metrics file)"
+        ) from None
     out = []
-    for lineno, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         try:
@@ -59,6 +73,8 @@ def metrics_lines(path: Path, strict: bool = False) -> list[tuple[int, dict[str,
             if strict:
                 raise DataError(path, f"line {lineno}", f"not valid JSON ({e.msg})") from e
             continue
+        except RecursionError:
+            raise DataError(path, f"line {lineno}", "JSON nested too deeply") from None
         if isinstance(rec, dict):
             out.append((lineno, rec))
         elif strict:
@@ -100,7 +116,7 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, title: str) -> Path:
     panels = [("loss", k) for k in loss_terms(all_records)]
     panels += [("own", k) for k in OWN_PANELS if any(_finite(r.get(k)) for r in all_records)]
     if not panels:
-        raise ValueError("no finite metric to plot")
+        raise NoFiniteMetrics("no finite metric to plot (no records, or every value NaN)")
     cols = min(3, len(panels))
     nrows = -(-len(panels) // cols)
     width, height = 3.6 * cols + 2.4, 2.6 * nrows + 0.9

@@ -59,6 +59,7 @@ def curves(
     """
     from geoworld_cli.analysis.curves import (
         TENSORBOARD_DIR,
+        NoFiniteMetrics,
         plot_curves,
         read_metrics,
         tensorboard_available,
@@ -66,7 +67,7 @@ def curves(
     )
     from geoworld_cli.cli.common import open_run
     from geoworld_cli.cli.tables import summary_table
-    from geoworld_cli.errors import ConfigError, RunError
+    from geoworld_cli.errors import ConfigError, DataError, RunError
     from geoworld_cli.run.artifacts import METRICS_FILE
 
     paths = list(run) if run else [DEFAULT_RUN]
@@ -78,6 +79,8 @@ def curves(
         raise ConfigError(
             "--tensorboard needs the tensorboard package: pip install 'geoworld[tensorboard]'"
         )
+    if out is not None and out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file; expected a folder for curves-<stage>.png")
     runs = [open_run(p, create=False) for p in paths]
     names = [r.root.name or str(r.root) for r in runs]
     if len(set(names)) < len(names):
@@ -100,9 +103,12 @@ def curves(
                 write_tensorboard(records, owner.path(s, TENSORBOARD_DIR))
         if not series:
             continue
-        folder.mkdir(parents=True, exist_ok=True)
         where = ", ".join(str(x["metrics"]) for x in series)
-        png = plot_curves(series, folder / f"curves-{s}.png", f"{s} training curves — {where}")
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            png = plot_curves(series, folder / f"curves-{s}.png", f"{s} training curves — {where}")
+        except NoFiniteMetrics as e:
+            raise DataError(where, None, str(e)) from None
         written.append({"stage": s, "png": str(png), "runs": [x["label"] for x in series]})
     if not written:
         raise RunError(

@@ -340,6 +340,26 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))  # atomic write left no temp file
 
 
+def test_identical_saves_are_byte_identical(tmp_path):
+    """Issue 24 row 21: safetensors orders the metadata by a per-call hash; the files of the
+    same model (and of the same trainer state) must not depend on it."""
+    from safetensors import safe_open
+
+    from geoworld_cli.models.checkpoint import safetensors_bytes
+
+    model = make_model(action_dim=A, head="expmap0")
+    blobs = {save_world_model(model, tmp_path / f"m{i}.safetensors").read_bytes() for i in range(8)}
+    assert len(blobs) == 1
+    tensors = {"b": torch.ones(3, dtype=torch.float64), "a": torch.zeros(2, 2)}
+    meta = {"z": "1", "format": "x", "step": "4", "meta": "{}", "resume_key": "k"}
+    assert len({safetensors_bytes(tensors, dict(meta)) for _ in range(8)}) == 1
+    (tmp_path / "t.safetensors").write_bytes(safetensors_bytes(tensors, meta))
+    with safe_open(str(tmp_path / "t.safetensors"), "pt") as f:  # still a valid file
+        assert f.metadata() == meta and sorted(f.keys()) == ["a", "b"]
+        assert torch.equal(f.get_tensor("b"), tensors["b"])
+        assert torch.equal(f.get_tensor("a"), tensors["a"])
+
+
 def test_checkpoint_errors(tmp_path):
     with pytest.raises(RunError, match="not found"):
         load_world_model(tmp_path / "missing.safetensors")

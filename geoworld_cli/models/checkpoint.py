@@ -12,12 +12,11 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
 
 from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.models.config import ModelConfig
 from geoworld_cli.models.world_model import WorldModel
-from geoworld_cli.run.atomic import atomic_path
+from geoworld_cli.run.atomic import atomic_write_bytes
 
 FORMAT = "geoworld-world-model"
 FORMAT_VERSION = "1"
@@ -32,9 +31,29 @@ def save_world_model(model: WorldModel, path: str | Path) -> Path:
         "format_version": FORMAT_VERSION,
         "model_config": json.dumps(model.config.to_dict(), sort_keys=True),
     }
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+    atomic_write_bytes(path, safetensors_bytes(tensors, metadata))
     return path
+
+
+def safetensors_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+    """The safetensors file of ``tensors`` and ``metadata``, the same bytes for the same input.
+
+    ``safetensors`` writes the metadata from a Rust hash map, whose order changes from one call
+    to the next (identical runs gave different files); the header is rewritten here with the
+    metadata keys sorted and the tensors in the order of their data, which stays as written.
+    """
+    from safetensors.torch import save
+
+    blob = save(tensors, metadata=metadata)
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + n])
+    meta = header.pop("__metadata__", None)
+    out: dict = {} if meta is None else {"__metadata__": dict(sorted(meta.items()))}
+    for name in sorted(header, key=lambda k: (header[k]["data_offsets"], k)):
+        out[name] = header[name]
+    text = json.dumps(out, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the data stays 8-byte aligned, as safetensors keeps it
+    return len(text).to_bytes(8, "little") + text + blob[8 + n :]
 
 
 def read_model_config(path: str | Path) -> ModelConfig:

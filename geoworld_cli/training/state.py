@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from geoworld_cli.errors import RunError
-from geoworld_cli.run.atomic import atomic_path
+from geoworld_cli.run.atomic import atomic_write_bytes
 from geoworld_cli.training.distributed import DistContext
 
 #: ``format`` in the metadata; a file without it is refused (rerun with --force).
@@ -97,7 +97,7 @@ def save_trainer_state(
     meta: dict[str, Any],
 ) -> None:
     """Write the full training snapshot atomically (safetensors; JSON metadata, no pickle)."""
-    from safetensors.torch import save_file
+    from geoworld_cli.models.checkpoint import safetensors_bytes
 
     tensors: dict[str, Tensor] = {}
     for name, value in model.state_dict().items():
@@ -113,8 +113,7 @@ def save_trainer_state(
         "resume_key": resume_key,
         "meta": json.dumps({**meta, "optimizer": opt_meta}, sort_keys=True),
     }
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+    atomic_write_bytes(path, safetensors_bytes(tensors, metadata))  # same state, same bytes
 
 
 def load_trainer_state(path: Path) -> TrainerState:

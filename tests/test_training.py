@@ -705,3 +705,18 @@ def test_resumed_metrics_rows_equal_an_uninterrupted_run(tmp_path, base_run):
     row12 = next(i for i, r in enumerate(want) if r["split"] == "train" and r["step"] == 12)
     assert old[:row12] + old[row12 + 1 :] == want[:row12] + want[row12 + 1 :]
     assert old[row12]["step"] == 12 and old[row12]["loss"] != want[row12]["loss"]
+
+
+def test_identical_runs_give_byte_identical_checkpoints(tmp_path, base_run):
+    """Issue 24 row 21: the same training twice writes the same bytes (the safetensors metadata
+    order and the trainer state's wall-clock time made them differ)."""
+    blobs: dict[str, set[bytes]] = {"model.safetensors": set(), TRAINER_STATE_FILE: set()}
+    for i in range(3):
+        run = new_run(tmp_path, base_run, f"r{i}")
+        run_sft(run, sft_cfg(max_steps=4), progress=False)
+        for name, seen in blobs.items():
+            seen.add(run.path("sft", name).read_bytes())
+    assert {name: len(seen) for name, seen in blobs.items()} == {
+        "model.safetensors": 1,
+        TRAINER_STATE_FILE: 1,
+    }

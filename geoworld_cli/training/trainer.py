@@ -195,7 +195,6 @@ class Trainer:
                 "world_size": self.dist.world_size,
                 "retries": self.retries,
                 "total_steps": self.s.total_steps,
-                "saved_at": time.time(),
                 "log_window": self.window.to_meta(),
                 **self.extra_meta,
             }

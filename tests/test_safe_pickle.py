@@ -238,3 +238,31 @@ def test_npy_holding_a_pickled_dict_gives_plain_arrays(tmp_path):
     got = read_feature_file(tmp_path / "x.npy", "s3d")
     assert got.source == "s3d:npy-pickle"
     np.testing.assert_array_equal(got.array, arr)
+
+
+def python2_pickle(arr: np.ndarray) -> bytes:
+    """``{"frames_features": arr}`` as Python 2's cPickle protocol 0 writes it: array bytes in a
+    ``STRING`` opcode with ``\\x`` escapes (non-ASCII), names under ``numpy.core``."""
+    raw = repr(arr.astype("<f4").tobytes())[1:]  # b'...' -> '...' (Python 2's str repr)
+    rows, cols = arr.shape
+    text = (
+        "(dp0\nS'frames_features'\np1\ncnumpy.core.multiarray\n_reconstruct\np2\n"
+        "(cnumpy\nndarray\np3\n(I0\ntp4\nS'b'\np5\ntp6\nRp7\n"
+        f"(I1\n(I{rows}\nI{cols}\ntp8\ncnumpy\ndtype\np9\n(S'f4'\np10\nI0\nI1\ntp11\nRp12\n"
+        "(I3\nS'<'\np13\nNNNI-1\nI-1\nI0\ntp14\nbI00\n"
+        f"S{raw}\np15\ntp16\nbs."
+    )
+    return text.encode("ascii")
+
+
+def test_python2_protocol0_pickles_are_read(tmp_path):
+    arr = (np.arange(2 * 512, dtype=np.float32).reshape(2, 512) - 300.5) * 1.7
+    blob = python2_pickle(arr)
+    assert b"\\x" in blob  # non-ASCII bytes, escaped
+    want = pickle.loads(blob, encoding="latin1")["frames_features"]
+    np.testing.assert_array_equal(want, arr)
+    np.testing.assert_array_equal(safe_loads(blob)["frames_features"], arr)
+    (tmp_path / "100_v.npy").write_bytes(blob)
+    got = read_feature_file(tmp_path / "100_v.npy", "s3d")
+    assert got.source == "s3d:pickle"
+    np.testing.assert_array_equal(got.array, arr)

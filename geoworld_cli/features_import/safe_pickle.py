@@ -13,7 +13,7 @@ and numbers, which the pickle opcodes build without naming a class. Any other gl
 No code is not enough: a few hundred bytes of pickle can also nest a tuple so deep that hashing
 it overflows the C stack, share sub-tuples so that hashing one key takes 2^60 steps, or declare a
 (10^6, 10^6) array over a 4-byte buffer. So before anything is unpickled, :func:`check_stream`
-walks the opcodes (``pickletools.genops``, no object is built) and simulates the stack, refusing
+walks the opcodes (their arguments skipped, no object is built) and simulates the stack, refusing
 
 * more than :data:`MAX_OPCODES` opcodes (each builds at most one object),
 * containers nested deeper than :data:`MAX_DEPTH`,
@@ -137,7 +137,7 @@ def check_stream(data: bytes) -> None:
 
     count = 0
     try:
-        for op, arg, _pos in pickletools.genops(io.BytesIO(data)):
+        for op, arg in _opcodes(data):
             count += 1
             if count > MAX_OPCODES:
                 raise UnsafePickle(f"refused a pickle of more than {MAX_OPCODES:,} opcodes")
@@ -211,8 +211,66 @@ def check_stream(data: bytes) -> None:
                 raise UnsafePickle(f"refused a pickle with opcode {name}")
     except UnsafePickle:
         raise
-    except Exception as e:  # genops on a corrupt stream
+    except Exception as e:  # a corrupt stream
         raise UnsafePickle(f"not a readable pickle ({type(e).__name__}: {e})") from None
+
+
+_OPS = {op.code.encode("latin1"): op for op in pickletools.opcodes}
+#: Arguments whose value the pre-scan needs (memo indices, frame sizes); others are skipped.
+_UINT = {"uint1": 1, "uint4": 4, "uint8": 8}
+#: Length-prefixed arguments: size of the length field and whether it is signed.
+_PREFIXED = {
+    pickletools.TAKEN_FROM_ARGUMENT1: (1, False),
+    pickletools.TAKEN_FROM_ARGUMENT4: (4, True),
+    pickletools.TAKEN_FROM_ARGUMENT4U: (4, False),
+    pickletools.TAKEN_FROM_ARGUMENT8U: (8, False),
+}
+
+
+def _opcodes(data: bytes):
+    """(opcode, integer argument or None) of each opcode of the pickle in ``data``, up to STOP.
+
+    Like ``pickletools.genops``, but arguments are skipped, not decoded (genops refuses the
+    non-ASCII ``STRING`` arguments of Python 2 pickles, and would copy every array's bytes).
+    """
+    pos, end = 0, len(data)
+    while True:
+        if pos >= end:
+            raise UnsafePickle("not a readable pickle (no STOP opcode)")
+        op = _OPS.get(data[pos : pos + 1])
+        if op is None:
+            raise UnsafePickle(f"not a readable pickle (unknown opcode {data[pos : pos + 1]!r})")
+        pos += 1
+        arg = None
+        spec = op.arg
+        if spec is not None:
+            n = spec.n
+            if n >= 0:
+                if pos + n > end:
+                    raise UnsafePickle("not a readable pickle (truncated)")
+                if spec.name in _UINT:
+                    arg = int.from_bytes(data[pos : pos + n], "little")
+                pos += n
+            elif n == pickletools.UP_TO_NEWLINE:
+                for _ in range(2 if spec.name == "stringnl_noescape_pair" else 1):
+                    nl = data.find(b"\n", pos)
+                    if nl < 0:
+                        raise UnsafePickle("not a readable pickle (truncated)")
+                    if op.name in ("PUT", "GET"):
+                        arg = int(data[pos:nl])
+                    pos = nl + 1
+            else:
+                width, signed = _PREFIXED[n]
+                if pos + width > end:
+                    raise UnsafePickle("not a readable pickle (truncated)")
+                size = int.from_bytes(data[pos : pos + width], "little", signed=signed)
+                pos += width
+                if size < 0 or pos + size > end:
+                    raise UnsafePickle("not a readable pickle (an argument past the end)")
+                pos += size
+        yield op, arg
+        if op.name == "STOP":
+            return
 
 
 def _bound(node: _Node) -> None:

@@ -77,10 +77,18 @@ def test_pipeline_recipes_expand(tmp_path):
     spec = spec_from(lam, "sweep_lambda.toml", None, None, [], None, None)
     assert spec.grid["sft.lam"] == [0.0, 0.25, 0.5, 0.75, 1.0]
     assert len(spec.points()) == 2 * 5 * len(spec.seeds)
+    spec.check_runs(spec.points(), "sweep_lambda.toml")  # every run's values are valid
     tri = tomllib.loads((REPO / "pipelines" / "ablation_triangle.toml").read_text())
     spec = spec_from(tri, "ablation_triangle.toml", None, None, [], None, None)
     names = [p.name.rsplit("-seed", 1)[0] for p in spec.points()]
     assert sorted(set(names)) == ["beta0", "hinge", "slack"] and spec.stages == ["grl", "plan"]
+    spec.check_runs(spec.points(), "ablation_triangle.toml")
+    for recipe in sorted((REPO / "pipelines").glob("*.toml")):  # every shipped sweep recipe
+        data = tomllib.loads(recipe.read_text())
+        if "sweep" in data:
+            spec = spec_from(data, recipe.name, tmp_path / "r", None, [], None, None)
+            spec.check_runs(spec.points(), recipe.name)
+    assert not (tmp_path / "r").exists()
 
 
 def test_lambda_sweep_two_seeds_gives_one_table_with_a_lambda_column(tmp_path, base_run):  # noqa: F811
@@ -174,6 +182,7 @@ def test_root_that_is_a_file_is_one_line(tmp_path):
         ("", ["plan.horizons=[3],[0]"], "[plan]: invalid horizon = 0"),
         ("", ["sft.seed=0,100000000000000000000"], "[sft]: invalid seed = 1000000"),
         ("not_a_key = 1\n", ["sft.lam=0.5"], "[sft]: unknown key 'not_a_key'"),
+        ("", ["sft.lam=0.5", "grl.beta=abc"], "[grl] key 'beta': got 'abc'"),  # grl not run
     ],
 )
 def test_values_are_checked_before_anything_is_written(tmp_path, recipe_extra, sets, needle):

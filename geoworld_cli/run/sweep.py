@@ -179,14 +179,15 @@ class SweepSpec:
     def check_runs(self, points: list[Point], source_name: str) -> None:
         """Build every stage config of every run from its recipe, as the stage will (types,
         ranges, unknown keys, seeds), and write its recipe text: ConfigError naming the run
-        before any folder is written or any stage runs."""
+        before any folder is written or any stage runs. A table of a stage the sweep does not
+        run is checked too (its values were given for a reason)."""
         from geoworld_cli.config import build_config
 
         seen: set[tuple[str, str]] = set()
         for point in points:
             tables = self.run_recipe(point)
             where = f"{source_name} (run {point.name})"
-            for stage in self.stages:
+            for stage in [s for s in STAGES if s in self.stages or s in tables]:
                 values = dict(tables.get(stage, {}))
                 key = (stage, _without_seed(values))
                 if key in seen:

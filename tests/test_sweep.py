@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -208,12 +210,24 @@ def test_seed_lists_are_bounded(tmp_path):
 
 
 def test_a_huge_grid_is_refused_at_once(tmp_path):
+    """10^9 points: an error at once (it was a MemoryError after 83 s). Run as a child process
+    with 4 GB of address space, so that a regression fails instead of filling the machine."""
     keys = ["lr", "lam", "weight_decay", "batch_size", "max_steps", "window", "seed", "log_every"]
     grid = "\n".join(f'"sft.{k}" = [{", ".join(str(i + 1) for i in range(14))}]' for k in keys)
+    (tmp_path / "r.toml").write_text(f"[sweep.grid]\n{grid}\n")
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30)); "
+        "from geoworld_cli.cli.app import main; sys.argv[0] = 'geoworld'; main()"
+    )
+    args = ["sweep", "--recipe", str(tmp_path / "r.toml"), "--root", str(tmp_path / "r")]
     start = time.monotonic()
-    res, lines = sweep_cli(tmp_path, f"[sweep.grid]\n{grid}\n", "--root", str(tmp_path / "r"))
-    assert_one_line_error(res, lines, "expands to 1,475,789,056 runs; at most 10,000")
-    assert time.monotonic() - start < 10 and not (tmp_path / "r").exists()
+    res = subprocess.run(
+        [sys.executable, "-c", code, *args], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert len(lines) == 1 and "expands to 1,475,789,056 runs; at most 10,000" in lines[0]
+    assert time.monotonic() - start < 30 and not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize("name", ["../../x", "/abs/x", "a/b", ".hidden", "", "a\nb", 5])

@@ -36,7 +36,18 @@ def test_demo_test_preset_end_to_end_and_resume(tmp_path: Path):
     # and let the prior propose CEM samples
     models = {f"{g} {c} (paper)" for g in ("GeoWorld", "Euclidean") for c in ("SFT", "SFT+GRL")}
     models |= {f"{g} SFT+GRL (paper, prior, proposals)" for g in ("GeoWorld", "Euclidean")}
-    assert {"Random", "Retrieval", "True world, id ties (task)"} | models <= labels
+    baselines = {"Random", "Retrieval", "Step chain", "Endpoints + chain"}
+    baselines |= {
+        "Sequence model + chain",
+        "True world, id ties (task)",
+        "True world + prior (task)",
+    }
+    assert baselines | models <= labels
+    # the bounds name the best model-free row and the ceiling at every horizon
+    for h in ("3", "4"):
+        bound = report["bounds"]["horizons"][h]
+        assert bound["best_model_free"]["label"] in baselines
+        assert bound["ceiling"]["label"] == "True world + prior (task)"
     for png in out["plots"].values():
         assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A rerun skips every sub-stage that is up to date.

@@ -44,6 +44,8 @@ GEOMETRIES = ("hyperbolic", "euclidean")
 #: Planners without a world model (the strongest of them is the table's "best model-free"),
 #: then the true world: the task oracle (ties by id) and the ceiling (ties by the step prior).
 BASELINES = ("random", "retrieval", "chain", "endpoints", "sequence", "oracle", "ceiling")
+#: The baselines every preset plans on val as well as test (the others: ``model_free_splits``).
+VAL_BASELINES = ("random", "retrieval", "oracle")
 
 
 @dataclass
@@ -90,8 +92,8 @@ class DemoConfig:
     iterations: int | None = setting(None, "CEM iterations I (default: preset's).")
     order_marks: int | None = setting(
         None,
-        "Order marks of the demo's world (geoworld synth --order-marks; 0 = order hidden, "
-        "the world of releases before; default: the preset's).",
+        "Order marks of the demo's world (geoworld synth --order-marks; default: the preset's, "
+        "6, the order-visible world; 0 = today's order-hidden world of releases before).",
     )
     model_preset: Literal["tiny", "small", "base"] | None = setting(
         None, "Model size of sft (default: preset's).", cli=False
@@ -241,6 +243,8 @@ def run_demo(
         step("extract", base.root, lambda: run_extract(base, extract_cfg, force=force))
         for split in ("val", "test"):
             for name in BASELINES:
+                if name not in VAL_BASELINES and split not in budget.model_free_splits:
+                    continue
                 oracle = name in ("oracle", "ceiling")
                 values = {"method": "oracle" if oracle else name, "checkpoint": "none"}
                 values["horizons"] = horizons

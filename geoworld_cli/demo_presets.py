@@ -19,6 +19,12 @@ PRIOR_GRID = (0.03, 0.1, 0.3)
 #: --prior-proposals``): chosen on validation episodes (docs/RESULTS.md, benchmark world, T=4,
 #: weight x share grid {0.1, 0.3} x {0.5, 0.9}, mean SR of both geometries' first seed).
 PRIOR_PROPOSALS = 0.9
+#: Order marks of the demo's world (``synth --order-marks``): the smallest board that shows every
+#: step of every episode a preset plans (T <= 6), so the goal reveals the order of its steps and
+#: an energy on the goal can tell apart the orders that today's world (``--order-marks 0``, the
+#: world of releases before) hides. A choice about the world, made before any model was trained
+#: on it (docs/RESULTS.md, "Order-visible world").
+ORDER_MARKS = 6
 
 
 @dataclass(frozen=True)
@@ -39,7 +45,7 @@ class Budget:
     iterations: int
     grid: int
     delta_size: int
-    synth: tuple[tuple[str, Any], ...] = ()  # overrides of the synth preset
+    synth: tuple[tuple[str, Any], ...] = (("order_marks", ORDER_MARKS),)  # synth overrides
     seeds: int = 1
     #: Splits on which the SFT checkpoint is planned (pure energy; the tables' SFT rows). No
     #: choice reads them, so the demo plans them on test only.
@@ -59,6 +65,9 @@ class Budget:
     #: Also plan pure terminal energy searched with the prior's proposals (prior weight 0,
     #: ``prior_proposals`` of the samples proposed): the score is the model's energy alone.
     energy_proposals: bool = False
+    #: Splits of the planners without a world model that learn from the training split (chain,
+    #: endpoints, sequence) and of the true-world ceiling; no choice reads their val plans.
+    model_free_splits: tuple[str, ...] = ("val", "test")
 
     def with_options(self, cfg: DemoConfig) -> Budget:
         """This budget with the ``geoworld demo`` options that override it (unset: the preset's)."""
@@ -135,7 +144,7 @@ PRESETS: dict[str, Budget] = {
         iterations=5,
         grid=31,
         delta_size=400,
-        synth=(("videos_per_task", 100), ("test_fraction", 0.15)),
+        synth=(("videos_per_task", 100), ("test_fraction", 0.15), ("order_marks", ORDER_MARKS)),
         seeds=3,
         sft_splits=(),
         grl_splits=("test",),
@@ -156,4 +165,5 @@ PRESETS["demo"] = dataclasses.replace(
     energy_horizons=(),
     energy_proposals=False,
     prior_grid=(0.1, 0.3),
+    model_free_splits=("test",),  # keeps `make demo` within its 10 minutes
 )

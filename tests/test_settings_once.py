@@ -250,12 +250,14 @@ def test_pipelines_demo_toml_says_what_the_demo_preset_does():
 #: and when the demo preset stopped planning pure-energy val episodes (they chose nothing), and
 #: when the benchmark was sized for under an hour (SFT 400 + GRL 300, no SFT or val pure rows,
 #: pure energy at T = 3, 4 with and without the prior's proposals), and when every preset
-#: gained the model-free planners (chain, endpoints, sequence) and the true-world ceiling.
+#: gained the model-free planners (chain, endpoints, sequence) and the true-world ceiling (the
+#: demo preset plans them on test only), and when the presets' world became the order-visible
+#: one (synth --order-marks 6).
 DEMO_STAGE_HASHES = {
-    "test": "ff91aa50adfd6839",
-    "demo": "aaefa25366781001",
-    "benchmark": "932c1b8aac43836f",
-    "demo-options": "7c4aa23d3f03d8e0",
+    "test": "360b84eb091d824a",
+    "demo": "dff798009cb5b65c",
+    "benchmark": "f3ef6d3a341e8aea",
+    "demo-options": "cdf0f6db645a1b3e",
 }
 
 

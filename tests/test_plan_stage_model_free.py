@@ -150,3 +150,17 @@ def test_evaluate_writes_the_bounds_section(tmp_path, base):  # noqa: F811
     summary = json.loads(run.path("plans", "oracle_prior-none-T2", "summary.json").read_text())
     assert per["expected_inverse_n"]["all"] == summary["oracle_expected_sr_uniform"]
     assert "## Bounds" in res.markdown
+
+
+def test_unseen_split_plans_the_step_sequences_no_training_episode_has(tmp_path, novel_base):
+    base_root, ds, _ = novel_base
+    run = new_run(tmp_path, base_root)
+    train = {e.actions for e in build_episodes(ds, 3, convention="pdpp", split="train")}
+    test = build_episodes(ds, 3, convention="pdpp", split="test")
+    want = sorted(e.episode_id for e in test if e.actions not in train)
+    assert 0 < len(want) < len(test)
+    res = run_plan(run, PlanConfig(method="retrieval", horizons=[3], split="unseen"))
+    plans = read_plans(res.sets[0].plans_path)
+    assert sorted(plans["episode_id"]) == want
+    # retrieval copies a training sequence: it solves none of them
+    assert res.sets[0].summary["metrics"]["sr"] == 0.0

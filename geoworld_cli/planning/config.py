@@ -22,7 +22,7 @@ PERFORMANCE_FIELDS = ("max_batch", "device", "sharing", "episode_block")
 
 
 #: Split labels that appear in stage names (a tag may not be one of them).
-SPLIT_WORDS = ("train", "val", "test", "novel")
+SPLIT_WORDS = ("train", "val", "test", "novel", "unseen")
 
 #: Longest plan accepted (the episode tables and every model are far shorter).
 MAX_HORIZON = 256
@@ -81,7 +81,8 @@ class PlanConfig:
         "Episodes to plan: test (the default), val = the training videos that sft and grl "
         "held out (choose every setting on val; plan test once, at the end), or novel = the "
         "test episodes whose true (start, goal) state pair no training episode has "
-        "(synthetic worlds: novel compositions).",
+        "(synthetic worlds: novel compositions), or unseen = the test episodes whose step "
+        "sequence no training episode has (any dataset; retrieval cannot solve them).",
     )
     seed: int = setting(0, "Seed of CEM and random.")
     val_fraction: float = setting(0.1, "With --split val: the training stages' value.")

@@ -7,7 +7,11 @@ Split ``val``: the held-out training videos of the checkpoint's training (``trai
 Split ``novel`` (synthetic worlds): the *novel-composition* test episodes, those whose (true
 start state, true goal state) pair occurs in no training episode of the same horizon. There
 copying a training episode (retrieval) or decoding a memorised (start, goal) -> steps map
-cannot succeed by recall; a model of the dynamics can.
+cannot succeed by recall; a model of the dynamics can. (In a procedural world whose videos
+vary their initial scene, true states rarely repeat, so nearly every test episode is novel.)
+Split ``unseen`` (any dataset): the test episodes whose *step sequence* occurs in no training
+episode of the same horizon: retrieval, which copies a training sequence, cannot solve one, and
+a planner must compose steps it has seen in other orders or contexts.
 """
 
 from __future__ import annotations
@@ -63,17 +67,23 @@ def validation_dataset(ds, cfg, checkpoint: Path | None):
 
 #: The split label of the novel-composition test episodes.
 NOVEL_SPLIT = "novel"
+#: The split label of the test episodes whose step sequence no training episode has.
+UNSEEN_SPLIT = "unseen"
 
 
 def episodes_for(store, ds, horizon: int, convention: str, split: str) -> tuple[list, int]:
     """The split's episodes whose features are all present, and how many were dropped
-    (``novel``: the test episodes of :func:`novel_episodes`; those not novel are not counted
-    as dropped)."""
+    (``novel``: the test episodes of :func:`novel_episodes`, ``unseen``: those whose step
+    sequence no training episode has; the test episodes left out are not counted as
+    dropped)."""
     from geoworld_cli.data.episodes import build_episodes
 
-    if split == NOVEL_SPLIT:
+    if split in (NOVEL_SPLIT, UNSEEN_SPLIT):
         test, dropped = episodes_for(store, ds, horizon, convention, "test")
         train = build_episodes(ds, horizon, convention=convention, split="train")
+        if split == UNSEEN_SPLIT:
+            seen = {tuple(e.actions) for e in train}
+            return [e for e in test if tuple(e.actions) not in seen], dropped
         return novel_episodes(ds, test, train), dropped
     candidates = build_episodes(ds, horizon, convention=convention, split=split)
     kept = store.available(candidates)

@@ -19,8 +19,26 @@ def one_line(text: str) -> str:
         if ch.isprintable() or ch == " ":
             out.append(ch)
         else:
-            out.append(_ESCAPES.get(ch) or ascii(ch)[1:-1])
+            out.append(_ESCAPES.get(ch) or _escape(ch))
     return "".join(out)
+
+
+def path_text(path: object) -> str:
+    """``path`` as valid UTF-8 text for a table cell or a JSON value: bytes of a file name that
+    are not UTF-8 (held by Python as surrogate escapes) are written as ``\\xNN``."""
+    text = str(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raw = text.encode("utf-8", "surrogateescape")
+        text = raw.decode("utf-8", "backslashreplace")
+    return text
+
+
+def _escape(ch: str) -> str:
+    if "\udc80" <= ch <= "\udcff":  # an undecodable byte of a file name (surrogateescape)
+        return f"\\x{ord(ch) - 0xDC00:02x}"
+    return ascii(ch)[1:-1]
 
 
 class GeoWorldError(Exception):
@@ -41,6 +59,20 @@ class DataError(GeoWorldError):
         self.where = where
         loc = f"{self.path}:{where}" if where else self.path
         super().__init__(f"{loc}: {message}")
+
+
+def require_regular(path: object) -> None:
+    """DataError unless ``path`` is a regular file (or missing: the caller reports that): a
+    FIFO, a device or a link to one would block a reader forever or feed it endless bytes."""
+    import os
+    import stat
+
+    try:
+        st = os.stat(path)  # follows links: a link to /dev/zero is a device
+    except OSError:
+        return
+    if not stat.S_ISREG(st.st_mode):
+        raise DataError(path, None, "not a regular file (a FIFO, a device or a link to one)")
 
 
 class RunError(GeoWorldError):

@@ -29,7 +29,7 @@ from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.segments import annotation_anomalies, sort_segments
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.data.video_files import find_videos
-from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.errors import ConfigError, DataError, require_regular
 
 ANNOTATION_FILE = "COIN.json"
 ACTION_CSV = "target_action_mapping.csv"
@@ -67,6 +67,7 @@ def annotation_path(root: Path) -> Path:
 
 def read_database(path: Path) -> dict[str, Any]:
     """The ``database`` object of a COIN.json-format file (broken JSON names line and column)."""
+    require_regular(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -321,6 +322,7 @@ def _taxonomy_anomalies(
 
 
 def _csv_rows(path: Path, columns: tuple[str, ...]):
+    require_regular(path)
     try:
         f = open(path, encoding="utf-8-sig", newline="")
     except OSError as e:

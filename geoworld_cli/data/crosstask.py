@@ -32,7 +32,7 @@ from geoworld_cli.data.ids import check_id
 from geoworld_cli.data.segments import annotation_anomalies, sort_segments
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
 from geoworld_cli.data.video_files import find_videos
-from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.errors import ConfigError, DataError, require_regular
 
 VOCABULARIES = ("merged", "task")
 
@@ -290,6 +290,7 @@ def _require(path: Path) -> Path:
 
 
 def _open(path: Path):
+    require_regular(path)
     try:
         return open(path, encoding="utf-8", newline="")
     except OSError as e:
@@ -297,6 +298,7 @@ def _open(path: Path):
 
 
 def _read_lines(path: Path) -> list[str]:
+    require_regular(path)
     try:
         return path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:

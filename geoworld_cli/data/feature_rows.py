@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from geoworld_cli.data.features import FEATURE_COLUMNS
+from geoworld_cli.errors import path_text
 
 
 def empty_columns() -> dict[str, list]:
@@ -48,7 +49,7 @@ def video_record(video, path, part: int) -> dict[str, Any]:
         "video_id": video.video_id,
         "task_id": video.task_id,
         "split": video.split,
-        "path": str(path) if path is not None else None,
+        "path": path_text(path) if path is not None else None,
         "status": "ok",
         "reason": None,
         "backend": None,

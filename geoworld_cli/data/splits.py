@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli.data.types import ProcedureDataset, Video
-from geoworld_cli.errors import ConfigError, DataError
+from geoworld_cli.errors import ConfigError, DataError, require_regular
 
 SPLITS = ("pdpp", "official", "val", "random", "none")
 CROSSTASK_PDPP = ("splits/pdpp_train_list.json", "splits/pdpp_test_list.json")
@@ -242,6 +242,7 @@ def _val(ds: ProcedureDataset) -> dict[str, str]:
     if not path.is_file():
         raise DataError(path, None, "missing file (the val split reads CrossTask's videos_val.csv)")
     val: set[str] = set()
+    require_regular(path)
     with open(path, encoding="utf-8", newline="") as f:
         for n, row in enumerate(csv.reader(f), start=1):
             if not row or not "".join(row).strip():
@@ -264,6 +265,7 @@ def _relabel(
 
 
 def _load_json(path: Path) -> Any:
+    require_regular(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:

@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from geoworld_cli.data.types import ProcedureDataset, Segment, Task, Video
-from geoworld_cli.errors import DataError
+from geoworld_cli.errors import DataError, path_text
 from geoworld_cli.run.atomic import atomic_path
 
 FORMAT_VERSION = 1
@@ -66,7 +66,7 @@ def dataset_to_table(ds: ProcedureDataset) -> pa.Table:
         "video_id": [v.video_id for v in videos],
         "task_id": [v.task_id for v in videos],
         "split": [v.split for v in videos],
-        "path": [None if v.path is None else str(v.path) for v in videos],
+        "path": [None if v.path is None else path_text(v.path) for v in videos],
         "duration": [v.duration for v in videos],
         "segments": [
             [

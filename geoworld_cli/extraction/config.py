@@ -3,6 +3,7 @@ defaults per dataset and observation mode, and their checks."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,10 +161,23 @@ class ExtractConfig:
             from geoworld_cli.features_import.config import validate_precomputed
 
             validate_precomputed(self)
+        else:
+            self._refuse_precomputed_options()
         if self.encoder == "vjepa2" and not self.encoder_path:
             from geoworld_cli.encoders.vjepa2 import MISSING_WEIGHTS_HELP
 
             raise ConfigError(MISSING_WEIGHTS_HELP)
+
+    def _refuse_precomputed_options(self) -> None:
+        """ConfigError when an option only ``--encoder precomputed`` reads is given with another
+        encoder (it would be silently ignored)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name in ("features_dir", "features_format", "feature_window", "feature_pooling"):
+            if getattr(self, name) != defaults[name]:
+                raise ConfigError(
+                    f"{name} = {getattr(self, name)!s}: only --encoder precomputed reads it "
+                    f"(the encoder is {self.encoder}); drop it or use --encoder precomputed"
+                )
 
     def _check_bounds(self) -> None:
         """Upper bounds of the options that size memory (decoded frames held per batch)."""

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ import numpy as np
 
 from geoworld_cli.errors import one_line
 from geoworld_cli.features_import.safe_pickle import UnsafePickle, safe_load
+from geoworld_cli.run.fingerprint import NotARegularFile, open_regular
 
 FORMATS = ("auto", "crosstask", "s3d", "generic")
 #: The per-second dimension each named release has (None: any, consistent across videos).
@@ -95,7 +97,12 @@ def sniff(head: bytes) -> str:
 def read_feature_file(path: Path, fmt: str = "auto") -> VideoFeatures:
     """Read, check and convert one per-video feature file (FeatureFileError on any problem)."""
     try:
-        data = Path(path).read_bytes()
+        with os.fdopen(open_regular(path), "rb") as f:
+            data = f.read()
+    except NotARegularFile:
+        raise FeatureFileError(
+            f"{path}: not a regular file (a FIFO, a device or a link to one); not read"
+        ) from None
     except OSError as e:
         raise FeatureFileError(f"unreadable feature file {path}: {e.strerror or e}") from None
     container = sniff(data[:16])
@@ -167,9 +174,9 @@ def _load(data: bytes, container: str) -> tuple[Any, str]:
             "a Parquet file among per-video files; give a Parquet table of all videos as "
             "--features-dir TABLE.parquet"
         )
+    # the content is never quoted: the file may be a link to any file the user can read
     raise FeatureFileError(
-        "not a NumPy (.npy/.npz), pickle or safetensors file (unrecognised first bytes "
-        f"{data[:8]!r})"
+        "not a NumPy (.npy/.npz), pickle or safetensors file (unrecognised first bytes)"
     )
 
 

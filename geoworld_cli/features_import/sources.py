@@ -15,6 +15,7 @@ the same length in every row); a video's rows must cover seconds 0..L-1 exactly 
 from __future__ import annotations
 
 import os
+import stat
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -29,6 +30,8 @@ from geoworld_cli.features_import.readers import (
 )
 
 TABLE_COLUMNS = ("video_id", "second", "feature")
+#: Candidate files a failure reason names (then "and N more"), so the reason stays short.
+MAX_NAMED = 5
 
 
 class FolderSource:
@@ -44,8 +47,10 @@ class FolderSource:
 
     def missing_reason(self, video_id: str) -> str:
         if video_id in self.ambiguous:
-            names = ", ".join(str(p) for p in self.ambiguous[video_id])
-            return f"several feature files for {video_id}: {names}"
+            paths = self.ambiguous[video_id]
+            names = ", ".join(str(p) for p in paths[:MAX_NAMED])
+            more = f" and {len(paths) - MAX_NAMED:,} more" if len(paths) > MAX_NAMED else ""
+            return f"several feature files for {video_id} ({len(paths):,}): {names}{more}"
         return (
             f"missing feature file: none for {video_id} under {self.root} (looked for "
             f"{video_id}.* and *_{video_id}.*)"
@@ -72,6 +77,8 @@ def index_files(root: Path, video_ids: set[str]) -> tuple[dict[str, Path], dict[
             if vid is None:
                 continue
             path = Path(dirpath, name)
+            if not _is_regular(path):  # a FIFO, a device, a link to one: never opened
+                continue
             found.setdefault(vid, []).append(path)
             if stem == vid:
                 exact.setdefault(vid, []).append(path)
@@ -85,6 +92,13 @@ def index_files(root: Path, video_ids: set[str]) -> tuple[dict[str, Path], dict[
         else:
             ambiguous[vid] = paths
     return files, ambiguous
+
+
+def _is_regular(path: Path) -> bool:
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return True  # a dangling link: kept, so the video's failure row names it
 
 
 def _match(stem: str, video_ids: set[str]) -> str | None:
@@ -241,6 +255,10 @@ def open_source(features_dir: Path, video_ids: Iterable[str], fmt: str):
         raise DataError(path, None, "--features-dir does not exist")
     if path.is_file():
         return TableSource(path, video_ids)
+    if not path.is_dir():
+        raise DataError(
+            path, None, "--features-dir is not a folder or a file (a FIFO, a device, a link to one)"
+        )
     entries = [p for p in path.iterdir() if not p.name.startswith(".")]
     if entries and all(p.is_file() and p.suffix == ".parquet" for p in entries):
         if len(entries) != 1:

@@ -1,12 +1,15 @@
-"""Cheap, stable, content-based fingerprints of input artifacts and configs.
+"""Stable, content-based fingerprints of input artifacts and configs.
 
-A file's fingerprint is its size and a SHA-256 of its content — the whole content up to
-:data:`FULL_HASH_BYTES`, and for larger files (videos, big feature shards) the first, middle and
-last :data:`SAMPLE_BYTES` — so a copied or moved run (``cp -r``, which changes modification
-times) keeps its fingerprints. Hashes are cached per process by (path, size, mtime), so a file
-is read at most once per command. A folder's fingerprint hashes its files' relative paths and
+A file's fingerprint is its size and a SHA-256 of its **whole** content, so any rewrite of an
+input is seen (however large the file, wherever the edit) and a copied or moved run
+(``cp -r``, which changes modification times and inodes) keeps its fingerprints. Hashes are
+cached per process by (path, device, inode, size, mtime_ns, ctime_ns), so a file is read at most
+once per command; a file rewritten in place changes its ctime at least, which the cache key
+holds, so the cache never hands out a stale hash. A folder's fingerprint hashes its files'
+relative paths (as bytes: names that are not UTF-8 are hashed as they are on disk) and
 fingerprints; hidden files (temp files, locks) and ``*.log`` files (console logs, written after
-the stage's outputs) are left out.
+the stage's outputs) are left out, and so is anything that is not a regular file (a FIFO, a
+device, a link to one: it is never opened, so it can never block or feed endless bytes).
 """
 
 from __future__ import annotations
@@ -15,39 +18,70 @@ import dataclasses
 import hashlib
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
 MISSING = "missing"
-#: Files up to this size are hashed whole; larger ones by three samples plus their size.
-FULL_HASH_BYTES = 64 * 1024 * 1024
-SAMPLE_BYTES = 1024 * 1024
 #: Files in a folder that its fingerprint ignores (besides hidden ones).
 IGNORED_SUFFIXES = (".log",)
+_BLOCK = 1 << 20
 
-_CACHE: dict[tuple[str, int, int], str] = {}
+_CACHE: dict[tuple, str] = {}
 
 
-def _content_hash(path: Path, size: int) -> str:
+class NotARegularFile(OSError):
+    """The path is a FIFO, a device, a socket or a folder (it is never read)."""
+
+
+def open_regular(path: str | os.PathLike[str]) -> int:
+    """A read-only descriptor of ``path``, NotARegularFile when it is not a regular file.
+
+    Opened non-blocking (a FIFO without a writer would block ``open`` forever), then checked
+    with ``fstat`` on the descriptor itself, so a file swapped for a FIFO after a ``stat``
+    cannot hang the reader either.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise NotARegularFile(f"not a regular file: {os.fsdecode(path)!r}")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def _content_hash(path: Path) -> tuple[int, str]:
+    """(size, hash) of the bytes of ``path`` (NotARegularFile for anything but a file)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        if size <= FULL_HASH_BYTES:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        else:
-            for offset in (0, size // 2, size - SAMPLE_BYTES):
-                f.seek(offset)
-                h.update(f.read(SAMPLE_BYTES))
-    return h.hexdigest()[:16]
+    size = 0
+    with os.fdopen(open_regular(path), "rb") as f:
+        for block in iter(lambda: f.read(_BLOCK), b""):
+            size += len(block)
+            h.update(block)
+    return size, h.hexdigest()[:16]
 
 
 def file_fingerprint(path: Path) -> str:
-    """``<size>:<content hash>`` of one file (cached by path, size and mtime)."""
-    st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    """``<size>:<hash of the whole content>`` of one regular file (cached by path, device,
+    inode, size, mtime and ctime; NotARegularFile for a FIFO, a device, ...)."""
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise NotARegularFile(f"not a regular file: {os.fsdecode(path)!r}")
+    key = (
+        os.fsencode(Path(path).resolve()),
+        st.st_dev,
+        st.st_ino,
+        st.st_size,
+        st.st_mtime_ns,
+        st.st_ctime_ns,
+    )
     cached = _CACHE.get(key)
     if cached is None:
-        cached = _CACHE[key] = f"{st.st_size}:{_content_hash(path, st.st_size)}"
+        size, digest = _content_hash(path)
+        cached = _CACHE[key] = f"{size}:{digest}"
     return cached
 
 
@@ -58,7 +92,10 @@ def path_fingerprint(path: str | os.PathLike[str]) -> str:
         return MISSING
     h = hashlib.sha256()
     if path.is_file():
-        h.update(f"{path.name}:{file_fingerprint(path)}".encode())
+        h.update(os.fsencode(path.name) + f":{file_fingerprint(path)}".encode())
+        return h.hexdigest()[:16]
+    if not path.is_dir():  # a FIFO, a device or a link to one: never opened
+        h.update(b"not a regular file")
         return h.hexdigest()[:16]
     for root, dirs, files in os.walk(path):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
@@ -66,13 +103,15 @@ def path_fingerprint(path: str | os.PathLike[str]) -> str:
             if name.startswith(".") or name.endswith(IGNORED_SUFFIXES):
                 continue
             p = Path(root, name)
-            rel = p.relative_to(path).as_posix()
+            rel = os.fsencode(p.relative_to(path).as_posix())
             try:
                 fp = file_fingerprint(p)
-            except OSError:  # a dangling link or an unreadable file: the stage reports it
-                h.update(f"{rel}:unreadable\n".encode())
+            except NotARegularFile:  # a FIFO or a device is never read
                 continue
-            h.update(f"{rel}:{fp}\n".encode())
+            except OSError:  # a dangling link or an unreadable file: the stage reports it
+                h.update(rel + b":unreadable\n")
+                continue
+            h.update(rel + f":{fp}\n".encode())
     return h.hexdigest()[:16]
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from geoworld_cli import __version__
-from geoworld_cli.errors import RunBusyError, RunError
+from geoworld_cli.errors import RunBusyError, RunError, path_text
 from geoworld_cli.run.artifacts import MANIFEST_FILE
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import MISSING, path_fingerprint
@@ -92,6 +92,11 @@ class RunDir:
         self.root = Path(root)
         self.source = source
         self.read_only = False  # set once a lock could not be created (read-only run)
+        if path_text(self.root.absolute()) != str(self.root.absolute()):
+            raise RunError(
+                f"run directory {path_text(self.root)}: its path is not UTF-8 text (the Parquet "
+                "library cannot open such names); use a folder whose path is UTF-8"
+            )
         if self.root.exists() and not self.root.is_dir():
             raise RunError(f"run directory {self.root} exists but is not a folder")
         if create:

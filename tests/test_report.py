@@ -377,3 +377,65 @@ def test_cli_json_and_table(two_runs):
     res = runner.invoke(app, ["evaluate", "--run", str(hyp.root), "--miou", "batch"])
     assert res.exit_code == 2
     assert "batch_size" in res.output
+
+
+def _one_line_exit_2(res, *needles: str) -> None:
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2, res.output
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
+    assert "Traceback" not in res.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def test_a_deeply_nested_summary_is_one_line(two_runs):
+    """Issue 24 row 18: a summary.json nested 100,000 deep is exit 2 naming the file."""
+    from geoworld_cli.cli.app import app
+
+    hyp, _ = two_runs
+    summary = hyp.path("plans", "cem-sft-T3", "summary.json")
+    summary.write_text("[" * 100_000 + "]" * 100_000)
+    res = CliRunner().invoke(app, ["evaluate", "--run", str(hyp.root)])
+    _one_line_exit_2(res, str(summary), "nested too deeply")
+    summary.write_bytes(b'{"identity": "\xff"}')
+    res = CliRunner().invoke(app, ["evaluate", "--run", str(hyp.root)])
+    _one_line_exit_2(res, str(summary), "byte 14", "not UTF-8")
+
+
+def test_out_must_be_a_folder_of_its_own(two_runs, tmp_path):
+    """Row 18 / Also: ``--out`` an existing file, the run itself or a stage's folder: exit 2,
+    nothing written there, no stage made stale."""
+    from geoworld_cli.cli.app import app
+
+    hyp, euc = two_runs
+    user = tmp_path / "notes.txt"
+    user.write_text("mine")
+    runner = CliRunner()
+    base = ["evaluate", "--run", str(hyp.root), "--run", str(euc.root), "--out"]
+    before = {k: hyp.stage_state(k) for k in hyp.read_manifest()["stages"]}
+    res = runner.invoke(app, [*base, str(user)])
+    _one_line_exit_2(res, "is a file")
+    assert user.read_text() == "mine"
+    for out in (hyp.root, hyp.root / "sft", hyp.path("plans", "cem-sft-T3"), euc.root / "plans"):
+        res = runner.invoke(app, [*base, str(out)])
+        _one_line_exit_2(res, f"--out {out}")
+        assert not (out / "results.md").exists()
+    assert {k: hyp.stage_state(k) for k in hyp.read_manifest()["stages"]} == before
+    assert "evaluate" not in hyp.read_manifest()["stages"]
+    res = runner.invoke(app, [*base, str(tmp_path / "report")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "report" / "results.md").is_file()
+
+
+def test_a_copied_run_stays_up_to_date(two_runs, tmp_path):
+    """Row 20: ``cp -r`` of the first run: status and evaluate agree it is up to date."""
+    import shutil
+
+    hyp, euc = two_runs
+    first = run_evaluate([hyp, euc], EvaluateConfig())
+    assert not first.skipped
+    copy = RunDir(shutil.copytree(hyp.root, tmp_path / "copy"))
+    assert copy.stage_state("evaluate") == ("up to date", "")
+    again = run_evaluate([copy, euc], EvaluateConfig())
+    assert again.skipped and again.report == first.report
+    assert run_evaluate([hyp, euc], EvaluateConfig()).skipped  # the original too

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from geoworld_cli.errors import RunError
+from geoworld_cli.errors import ConfigError, RunError
 from geoworld_cli.evaluation.config import EvaluateConfig
 from geoworld_cli.evaluation.report import build_report, find_plan_sets, render_markdown
 from geoworld_cli.run import RunDir, atomic_write_json, atomic_write_text, execute_stage
@@ -33,10 +33,48 @@ class EvaluateResult:
 
 
 def plan_inputs(runs: list[RunDir], split: str = "test") -> dict[str, Path]:
-    """Every completed plan folder of ``split`` in ``runs``, keyed "<run path>:<stage key>"."""
+    """Every completed plan folder of ``split`` in ``runs``, keyed "run<i>:<stage key>" (the
+    position of its run among ``--run``, not its path: a copied run, ``cp -r``, keeps its
+    input names, and its in-run paths and content fingerprints, so it stays up to date)."""
     return {
-        f"{ps.run.root}:{ps.key}": ps.folder for run in runs for ps in find_plan_sets(run, split)
+        f"run{i}:{ps.key}": ps.folder
+        for i, run in enumerate(runs)
+        for ps in find_plan_sets(run, split)
     }
+
+
+#: Folders of a run that belong to other stages (or to the run's bookkeeping).
+_STAGE_FOLDERS = {"extract", "sft", "grl", "plans", "landscape", "config", ".locks", "data"}
+
+
+def check_out(runs: list[RunDir], out: Path) -> None:
+    """ConfigError when ``--out`` is a file, a run directory itself or (inside) the folder of
+    another stage: evaluate writes only its own folder."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; expected a folder for results.md / .json")
+    target = out.resolve()
+    for run in runs:
+        root = run.root.resolve()
+        if target == root:
+            raise ConfigError(
+                f"--out {out} is the run directory {run.root}; give a folder of its own "
+                f"(default: {run.root / OUT_DIR})"
+            )
+        try:
+            first = target.relative_to(root).parts[0]
+        except ValueError:
+            continue
+        recorded = {
+            Path(str(rec.get("out_dir", key))).parts[0]
+            for key, rec in run.read_manifest().get("stages", {}).items()
+            if isinstance(rec, dict) and not key.startswith(STAGE_KEY)
+        }
+        if first in _STAGE_FOLDERS | recorded:
+            raise ConfigError(
+                f"--out {out} is inside {run.root / first}, the folder of another stage; "
+                "evaluate writes only its own folder"
+            )
 
 
 def run_evaluate(
@@ -57,6 +95,8 @@ def run_evaluate(
             f"first{' with --split ' + cfg.split if cfg.split != 'test' else ''}"
         )
     target = runs[0]
+    if out is not None:
+        check_out(runs, out)
 
     def body(ctx) -> dict[str, Any]:
         report = build_report(

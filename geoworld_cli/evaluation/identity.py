@@ -64,7 +64,7 @@ REQUIRED_WITH_MODEL = ("geometry", "objective")
 def _json(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return {}
     return data if isinstance(data, dict) else {}
 
@@ -158,8 +158,12 @@ def read_identity(run: RunDir, key: str, folder: Path) -> dict[str, Any]:
         raise RunError(f"{summary_path}: plan stage '{key}' left no summary.json; {rerun}")
     try:
         data = json.loads(summary_path.read_text())
+    except UnicodeDecodeError as e:
+        raise DataError(summary_path, f"byte {e.start}", "not UTF-8 text") from None
     except ValueError as e:
-        raise DataError(summary_path, None, f"not valid JSON ({e})") from e
+        raise DataError(summary_path, None, f"not valid JSON ({e})") from None
+    except RecursionError:
+        raise DataError(summary_path, None, "JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise DataError(summary_path, None, "expected a JSON object")
     ident = data.get("identity")

@@ -149,3 +149,145 @@ def test_out_that_is_a_file_is_one_line(tmp_path):
     res = runner.invoke(app, ["curves", "--run", str(run), "--out", str(tmp_path / "pngs")])
     assert res.exit_code == 0, res.output
     assert _png_size(tmp_path / "pngs" / "curves-sft.png")[0] > 100
+
+
+# ------------------------------------------------- TensorBoard export: its own output (row 17)
+class FakeWriter:
+    """Stands in for torch's SummaryWriter (the tensorboard package is an optional extra): it
+    writes one event file and keeps what it was given, so the export's own logic is tested."""
+
+    made: list[FakeWriter] = []
+
+    def __init__(self, log_dir: str):
+        self.logdir = Path(log_dir)
+        self.scalars: list[tuple[str, float, int, float | None]] = []
+        self.logdir.mkdir(parents=True, exist_ok=True)  # as SummaryWriter does
+        (self.logdir / "events.out.tfevents.fake").write_bytes(b"events")
+        FakeWriter.made.append(self)
+
+    def add_scalar(self, tag, value, step, walltime=None):
+        assert isinstance(step, int) and (walltime is None or isinstance(walltime, float))
+        self.scalars.append((tag, value, step, walltime))
+
+    def close(self):
+        pass
+
+
+@pytest.fixture
+def fake_tensorboard(monkeypatch):
+    import sys
+    import types
+
+    import geoworld_cli.analysis.curves as curves_mod
+
+    FakeWriter.made = []
+    module = types.ModuleType("torch.utils.tensorboard")
+    module.SummaryWriter = FakeWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", module)
+    monkeypatch.setattr(curves_mod, "tensorboard_available", lambda: True)
+    return FakeWriter
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+def test_tensorboard_export_writes_only_its_own_folder(tmp_path, base_run, fake_tensorboard):  # noqa: F811
+    """``curves --tensorboard`` through ``--from``: the source run's files and states are
+    untouched (it rewrote and staled the source's sft before); the events go to the curves
+    folder of the first --run, holding exactly the logged scalars."""
+    source = new_run(tmp_path, base_run, "source")
+    run_sft(source, sft_cfg(max_steps=4), progress=False)
+    from geoworld_cli.run import RunDir
+
+    child = tmp_path / "child"
+    RunDir(child).record_source(source)  # what `--from SOURCE` records
+    before = snapshot(source.root)
+    states = {k: source.stage_state(k) for k in ("extract", "sft")}
+    res = runner.invoke(app, ["curves", "--run", str(child), "--stage", "sft", "--tensorboard"])
+    assert res.exit_code == 0, res.output
+    after = snapshot(source.root)
+    assert {k: v for k, v in after.items() if not k.endswith(".log")} == {
+        k: v for k, v in before.items() if not k.endswith(".log")
+    }
+    assert {k: source.stage_state(k) for k in ("extract", "sft")} == states
+    assert states["sft"] == ("up to date", "")
+    logdir = child / "curves" / "tensorboard" / "child" / "sft"
+    assert (logdir / "events.out.tfevents.fake").is_file()
+    (writer,) = FakeWriter.made
+    assert writer.logdir == logdir
+    recs = read_metrics(source.path("sft", "metrics.jsonl"))
+    want = [(r["step"], r["loss"]) for r in recs if r["split"] == "train"]
+    got = [(step, v) for tag, v, step, _ in writer.scalars if tag == "train/loss"]
+    assert got == want
+
+
+def test_tensorboard_export_never_deletes_user_files(tmp_path, fake_tensorboard, monkeypatch):
+    from geoworld_cli.analysis.curves import TENSORBOARD_ENV, write_stage_curves
+
+    run, _ = run_with_metrics(tmp_path, GOOD.encode())
+    logdir = run / "curves" / "tensorboard" / "run" / "sft"
+    logdir.mkdir(parents=True)
+    (logdir / "mine.txt").write_text("user notes")
+    (logdir / "events.out.tfevents.old").write_bytes(b"old export")
+    res = runner.invoke(app, ["curves", "--run", str(run), "--tensorboard"])
+    assert res.exit_code == 0, res.output
+    assert (logdir / "mine.txt").read_text() == "user notes"
+    assert sorted(p.name for p in logdir.iterdir()) == ["events.out.tfevents.fake", "mine.txt"]
+    # the training stage's own export (sft/grl --tensorboard) too
+    stage_dir = tmp_path / "stage"
+    (stage_dir / "tensorboard").mkdir(parents=True)
+    (stage_dir / "metrics.jsonl").write_text(GOOD)
+    (stage_dir / "tensorboard" / "mine.txt").write_text("user notes")
+    monkeypatch.setenv(TENSORBOARD_ENV, "1")
+    assert write_stage_curves(stage_dir, "sft") is not None
+    assert (stage_dir / "tensorboard" / "mine.txt").read_text() == "user notes"
+    assert (stage_dir / "tensorboard" / "events.out.tfevents.fake").is_file()
+
+
+@pytest.mark.parametrize("kind", ["file", "link", "parent-file"])
+def test_tensorboard_folder_a_file_or_a_link_is_one_line(tmp_path, fake_tensorboard, kind):
+    run, _ = run_with_metrics(tmp_path, GOOD.encode())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "keep.txt").write_text("keep")
+    tb = run / "curves" / "tensorboard"
+    if kind == "file":
+        (tb / "run").mkdir(parents=True)
+        (tb / "run" / "sft").write_text("a user file")
+    elif kind == "link":
+        (tb / "run").mkdir(parents=True)
+        (tb / "run" / "sft").symlink_to(elsewhere)
+    else:
+        tb.parent.mkdir(parents=True)
+        tb.write_text("a user file")
+    res = runner.invoke(app, ["curves", "--run", str(run), "--tensorboard"])
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), res.output
+    assert "symbolic link" in lines[0] if kind == "link" else "is a file" in lines[0]
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["keep.txt"]
+    assert not FakeWriter.made
+
+
+@pytest.mark.parametrize(
+    ("line", "needle"),
+    [
+        (
+            '{"split": "train", "step": 4, "loss": 1.0, "time": "yesterday"}',
+            "\"time\": 'yesterday'",
+        ),
+        ('{"split": "train", "step": 4, "loss": 1.0, "time": NaN}', '"time": nan'),
+        ('{"split": "train", "step": 100000000000000000000000000000, "loss": 1.0}', "step 1000"),
+        ('{"split": "train", "step": -1, "loss": 1.0}', "step -1 outside"),
+    ],
+)
+def test_bad_times_and_huge_steps_are_one_line(tmp_path, fake_tensorboard, line, needle):
+    run, metrics = run_with_metrics(tmp_path, (GOOD + line + "\n").encode())
+    res = runner.invoke(app, ["curves", "--run", str(run), "--tensorboard"])
+    lines = [x for x in res.output.splitlines() if x.strip()]
+    assert res.exit_code == 2, res.output[-2000:]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {metrics}:line 2: "), lines
+    assert needle in lines[0]
+    assert not FakeWriter.made

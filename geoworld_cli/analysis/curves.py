@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from geoworld_cli.errors import DataError
+from geoworld_cli.errors import ConfigError, DataError, one_line
 from geoworld_cli.run.artifacts import CURVES_FILE, METRICS_FILE
 
 TENSORBOARD_DIR = "tensorboard"
@@ -170,25 +170,81 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, title: str) -> Path:
     return _save(fig, Path(path))
 
 
+#: TensorBoard steps are int64; wall times are seconds since 1970 (float).
+MAX_TB_STEP = 2**63 - 1
+#: The names of the event files a SummaryWriter writes (the only files an export removes).
+EVENTS_PREFIX = "events.out.tfevents."
+
+
+def tensorboard_records(path: Path) -> list[dict[str, Any]]:
+    """The records of ``path`` checked for a TensorBoard export: DataError naming the line for
+    a step outside [0, 2^63) or a ``"time"`` that is not a finite number of seconds."""
+    out = []
+    for lineno, rec in metrics_lines(path):
+        step = rec.get("step")
+        if not isinstance(step, int) or isinstance(step, bool):
+            continue  # not a record (as read_metrics)
+        if not 0 <= step <= MAX_TB_STEP:
+            raise DataError(path, f"line {lineno}", f"step {step} outside [0, 2^63)")
+        t = rec.get("time")
+        if t is not None and not (_finite(t) and t >= 0):
+            raise DataError(
+                path, f"line {lineno}", f'"time": {one_line(repr(t))[:60]} is not seconds >= 0'
+            )
+        out.append(rec)
+    return out
+
+
+def _summary_writer(logdir: Path):
+    """A ``torch.utils.tensorboard`` SummaryWriter (needs the ``tensorboard`` package)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(log_dir=str(logdir))
+
+
+def check_logdir(logdir: Path) -> None:
+    """ConfigError when ``logdir`` (or a folder on the way to it) is a file or a symbolic
+    link: events are written only into real folders."""
+    logdir = Path(logdir)
+    if logdir.is_symlink():
+        raise ConfigError(
+            f"{logdir}: is a symbolic link; TensorBoard events are written only into a folder "
+            "of geoworld's own (remove or rename it)"
+        )
+    if logdir.exists() and not logdir.is_dir():
+        raise ConfigError(f"{logdir}: is a file; expected the folder for TensorBoard events")
+
+
+def prepare_logdir(logdir: Path) -> None:
+    """Make ``logdir`` ready for a fresh export without deleting anything geoworld did not write:
+    only the event files of an earlier export (``events.out.tfevents.*``, directly in it) are
+    removed (:func:`check_logdir` first)."""
+    logdir = Path(logdir)
+    check_logdir(logdir)
+    logdir.mkdir(parents=True, exist_ok=True)
+    for entry in logdir.iterdir():
+        if entry.name.startswith(EVENTS_PREFIX) and (entry.is_symlink() or entry.is_file()):
+            entry.unlink()
+
+
 def write_tensorboard(records: list[dict[str, Any]], logdir: Path) -> Path:
     """The same scalars as TensorBoard events (``train/<key>``, ``val/<key>``) in ``logdir``.
 
     Uses ``torch.utils.tensorboard`` (needs the ``tensorboard`` package, the optional extra
-    ``geoworld[tensorboard]``); a previous event folder is replaced.
+    ``geoworld[tensorboard]``). The event files of an earlier export are replaced; any other
+    file in ``logdir`` is left alone (:func:`prepare_logdir`). ``records`` are those of
+    :func:`tensorboard_records` (steps and times checked).
     """
-    import shutil
-
-    from torch.utils.tensorboard import SummaryWriter
-
-    if logdir.exists():
-        shutil.rmtree(logdir)
-    writer = SummaryWriter(log_dir=str(logdir))
+    prepare_logdir(logdir)
+    writer = _summary_writer(logdir)
     try:
         for r in records:
             split = r.get("split", "train")
+            t = r.get("time")
+            walltime = float(t) if _finite(t) else None
             for k, v in r.items():
                 if k not in ("split", "step", "time") and _finite(v):
-                    writer.add_scalar(f"{split}/{k}", float(v), r["step"], walltime=r.get("time"))
+                    writer.add_scalar(f"{split}/{k}", float(v), r["step"], walltime=walltime)
     finally:
         writer.close()
     return logdir
@@ -218,7 +274,7 @@ def write_stage_curves(out: Path, label: str | None = None) -> Path | None:
             f"{stage} training curves — data: {metrics}",
         )
         if os.environ.get(TENSORBOARD_ENV) == "1":
-            write_tensorboard(records, Path(out) / TENSORBOARD_DIR)
+            write_tensorboard(tensorboard_records(metrics), Path(out) / TENSORBOARD_DIR)
     except Exception as e:  # the trained model matters more than its picture
         sys.stderr.write(f"warning: could not draw the curves of {metrics}: {e}\n")
         return None

@@ -46,8 +46,9 @@ def curves(
         bool,
         typer.Option(
             "--tensorboard",
-            help="Also write TensorBoard events of each run's stages to RUN/<stage>/tensorboard "
-            "(needs the optional extra geoworld[tensorboard]).",
+            help="Also write TensorBoard events of each run's stages to "
+            "OUT/tensorboard/<run>/<stage> (OUT: --out, default FIRST-RUN/curves; the runs' "
+            "own folders are never written; needs the optional extra geoworld[tensorboard]).",
         ),
     ] = False,
     as_json: JsonOpt = False,
@@ -60,9 +61,11 @@ def curves(
     from geoworld_cli.analysis.curves import (
         TENSORBOARD_DIR,
         NoFiniteMetrics,
+        check_logdir,
         plot_curves,
         read_metrics,
         tensorboard_available,
+        tensorboard_records,
         write_tensorboard,
     )
     from geoworld_cli.cli.common import open_run
@@ -86,10 +89,15 @@ def curves(
     if len(set(names)) < len(names):
         names = [str(r.root) for r in runs]
     folder = out or runs[0].path("curves")
+    # one plain folder name per run for its TensorBoard events (never a path)
+    tb_names = [r.root.resolve().name or "run" for r in runs]
+    if len(set(tb_names)) < len(tb_names):
+        tb_names = [f"{i + 1}-{n}" for i, n in enumerate(tb_names)]
     written = []
+    exports: list = []  # (records, logdir): only under the curves' own folder
     for s in stages:
         series = []
-        for rd, name in zip(runs, names, strict=True):
+        for rd, name, tb_name in zip(runs, names, tb_names, strict=True):
             try:
                 owner = rd.find(s)
             except RunError:
@@ -99,8 +107,11 @@ def curves(
                 continue
             records = read_metrics(metrics)
             series.append({"label": name, "records": records, "metrics": metrics})
-            if tensorboard:
-                write_tensorboard(records, owner.path(s, TENSORBOARD_DIR))
+            if tensorboard:  # checked before anything is written
+                logdir = folder / TENSORBOARD_DIR / tb_name / s
+                for parent in (folder / TENSORBOARD_DIR, logdir.parent, logdir):
+                    check_logdir(parent)
+                exports.append((tensorboard_records(metrics), logdir))
         if not series:
             continue
         where = ", ".join(str(x["metrics"]) for x in series)
@@ -110,6 +121,8 @@ def curves(
         except NoFiniteMetrics as e:
             raise DataError(where, None, str(e)) from None
         written.append({"stage": s, "png": str(png), "runs": [x["label"] for x in series]})
+    for records, logdir in exports:
+        write_tensorboard(records, logdir)
     if not written:
         raise RunError(
             "no metrics.jsonl of a completed "

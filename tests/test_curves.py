@@ -291,3 +291,28 @@ def test_bad_times_and_huge_steps_are_one_line(tmp_path, fake_tensorboard, line,
     assert len(lines) == 1 and lines[0].startswith(f"error: {metrics}:line 2: "), lines
     assert needle in lines[0]
     assert not FakeWriter.made
+
+
+# ----------------------------------------------- a damaged metrics.jsonl, then a rerun (row 22)
+@pytest.mark.parametrize(
+    "damage",
+    [b"\xff\xfe not text\n", b"[" * 100_000 + b"]" * 100_000 + b"\n"],
+    ids=["0xff", "deep"],
+)
+def test_sft_rerun_over_damaged_metrics_is_one_line(tmp_path, base_run, damage):  # noqa: F811
+    """Issue 24 row 22: the run's metrics.jsonl damaged after a finished sft; the rerun (which
+    resumes and truncates the log) is exit 2 naming the file, and the model is untouched."""
+    args = ["sft", "--run", str(tmp_path / "run"), "--preset", "tiny", "--window", "4"]
+    args += ["--batch-size", "8", "--max-steps", "4", "--log-every", "2", "--device", "cpu"]
+    args += ["--no-progress", "--from", str(base_run)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    metrics = tmp_path / "run" / "sft" / "metrics.jsonl"
+    model = (tmp_path / "run" / "sft" / "model.safetensors").read_bytes()
+    metrics.write_bytes(metrics.read_bytes() + damage)
+    res = runner.invoke(app, args)
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2, res.output[-2000:]
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    assert len(lines) == 1 and lines[0].startswith(f"error: {metrics}:line "), lines
+    assert (tmp_path / "run" / "sft" / "model.safetensors").read_bytes() == model

@@ -8,14 +8,42 @@ traceback. This module imports nothing, and :func:`main` imports the CLI inside 
 
 from __future__ import annotations
 
+import os
 import sys
 
 INTERRUPTED = "interrupted; rerun the same command to resume\n"
+#: Set by ``geoworld sweep --jobs N`` to its pid for the stage processes it starts: they die
+#: with it (a ``kill -9`` of the sweep leaves no stage running on).
+DIE_WITH_PARENT_ENV = "GEOWORLD_DIE_WITH_PARENT"
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """When :data:`DIE_WITH_PARENT_ENV` names this process's parent: ask the kernel (Linux
+    ``prctl(PR_SET_PDEATHSIG, SIGKILL)``) to kill this process when the parent dies, and exit
+    at once if it has died already (then this process was re-parented). The variable is
+    removed, so processes this one starts are not tied to the sweep."""
+    parent = os.environ.pop(DIE_WITH_PARENT_ENV, None)
+    if not parent:
+        return
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import ctypes.util
+        import signal
+
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no usable libc
+            pass
+    if str(os.getppid()) != parent:  # the parent died before the guard was set
+        os._exit(1)
 
 
 def main() -> None:
     """Import the CLI and run it; a Ctrl-C while importing is exit 130 with one line."""
     try:
+        die_with_parent()
         from geoworld_cli.cli.app import main as app_main
     except KeyboardInterrupt:
         sys.stderr.write(INTERRUPTED)

@@ -245,3 +245,132 @@ def test_plain_variant_names_still_expand(tmp_path):
     assert res.exit_code == 0, res.output
     assert [r["name"] for r in json.loads(res.stdout)["runs"]] == ["no-prior_2.b-seed0"]
     assert not (tmp_path / "root").exists()  # --dry-run writes nothing
+
+
+# ---------------------------------------------- two sweeps at once, kill -9 (issue 24 rows 11, 15)
+CHILD = (
+    "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30)); "
+    "from geoworld_cli.cli.app import main; sys.argv[0] = 'geoworld'; main()"
+)
+
+
+def sweep_child(args: list[str], **kw) -> subprocess.Popen:
+    """``geoworld sweep ARGS`` as a child process (6 GB of address space), in its own session
+    so that the test can end whatever it leaves."""
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **kw,
+    )
+
+
+def children_of(pid: int) -> set[int]:
+    out: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out |= {int(x) for x in (task / "children").read_text().split()}
+        except OSError:
+            pass
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def end_session(proc: subprocess.Popen) -> None:
+    import os
+    import signal
+
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait(timeout=30)
+
+
+def test_a_second_sweep_on_the_root_exits_3_and_the_first_completes(tmp_path, base_run):  # noqa: F811
+    """Row 11: the second sweep exits 3 with one line while the first runs; the first ends with
+    every run done and a table holding all of them."""
+    recipe = tmp_path / "sweep.toml"
+    recipe.write_text(RECIPE)
+    root = tmp_path / "root"
+    args = ["sweep", "--recipe", str(recipe), "--root", str(root), "--from", str(base_run)]
+    args += ["--set", "sft.lambda=0.25,0.75", "--seeds", "1"]
+    first = sweep_child([*args, "--json"])
+    try:
+        deadline = time.monotonic() + 120
+        while not (root / "sweep.json").exists() and time.monotonic() < deadline:
+            assert first.poll() is None, first.communicate()
+            time.sleep(0.05)
+        assert first.poll() is None, "the first sweep ended before the second started"
+        res = runner.invoke(app, args)
+        lines = [line for line in res.output.splitlines() if line.strip()]
+        assert res.exit_code == 3, res.output
+        assert len(lines) == 1 and "busy: another geoworld sweep is running" in lines[0], lines
+        out, err = first.communicate(timeout=300)
+    finally:
+        end_session(first)
+    assert first.returncode == 0, err[-3000:]
+    state = json.loads(out)["state"]
+    assert {k: v["status"] for k, v in state["runs"].items()} == {
+        "lam0.25-seed0": "done",
+        "lam0.75-seed0": "done",
+    }
+    assert json.loads((root / "sweep.json").read_text())["runs"] == state["runs"]
+    report = json.loads((root / "eval" / "results.json").read_text())
+    assert [r["settings"]["sft.lam"] for r in report["rows"]] == [0.25, 0.75]
+
+
+def test_kill_9_of_a_parallel_sweep_ends_its_stages(tmp_path, base_run):  # noqa: F811
+    """Row 15: ``kill -9`` of ``sweep --jobs 2`` ends both stage processes with it; the rerun
+    resumes, marks nothing failed and completes the table."""
+    import os
+    import signal
+
+    recipe = tmp_path / "sweep.toml"
+    recipe.write_text(RECIPE.replace("max_steps = 4", "max_steps = 400"))
+    root = tmp_path / "root"
+    args = ["sweep", "--recipe", str(recipe), "--root", str(root), "--from", str(base_run)]
+    args += ["--set", "sft.lambda=0.25,0.75", "--seeds", "1", "--jobs", "2"]
+    proc = sweep_child(args)
+    try:
+        deadline = time.monotonic() + 120
+        stages: set[int] = set()
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            stages = children_of(proc.pid)
+            running = [
+                root / n / "sft" / "metrics.jsonl" for n in ("lam0.25-seed0", "lam0.75-seed0")
+            ]
+            if len(stages) == 2 and all(p.exists() for p in running):
+                break
+            time.sleep(0.1)
+        assert len(stages) == 2, stages
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while any(alive(p) for p in stages) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(p) for p in stages), "stage processes outlived the sweep"
+    finally:
+        end_session(proc)
+    recipe.write_text(RECIPE.replace("max_steps = 4", "max_steps = 8"))  # a shorter rerun
+    res = subprocess.run(
+        [sys.executable, "-c", CHILD, *args, "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    runs = json.loads(res.stdout)["state"]["runs"]
+    assert {v["status"] for v in runs.values()} == {"done"}, runs

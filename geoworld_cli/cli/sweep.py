@@ -57,14 +57,49 @@ def _run_in_process(args: list[str]) -> int:
 
 
 def _run_subprocess(args: list[str], log: Path) -> int:
+    """Run ``geoworld ARGS`` as a child process that dies with this one (``entry.py``: a
+    ``kill -9`` of the sweep leaves no stage running); its exit code."""
+    import os
     import subprocess
     import sys
 
+    from geoworld_cli.entry import DIE_WITH_PARENT_ENV
+
+    env = {**os.environ, DIE_WITH_PARENT_ENV: str(os.getpid())}
     with open(log, "a", encoding="utf-8") as f:
         proc = subprocess.run(
-            [sys.executable, "-m", "geoworld_cli", *args], stdout=f, stderr=subprocess.STDOUT
+            [sys.executable, "-m", "geoworld_cli", *args],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
         )
     return proc.returncode
+
+
+#: Name of the sweep root's lock file (held while a sweep runs on that root).
+ROOT_LOCK = ".sweep.lock"
+#: How long a stage that is busy (exit 3: e.g. the stage of a sweep killed a moment ago, still
+#: ending) is waited for before the run is marked failed.
+BUSY_WAIT_S = 30.0
+
+
+def _lock_root(root: Path):
+    """The open, locked ``ROOT/.sweep.lock`` (RunBusyError, exit 3, when another sweep holds it;
+    the lock goes with the process, also on kill -9)."""
+    import fcntl
+
+    from geoworld_cli.errors import RunBusyError
+
+    f = open(root / ROOT_LOCK, "a")  # noqa: SIM115 - held until the sweep ends
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise RunBusyError(
+            f"sweep root {root} is busy: another geoworld sweep is running on it; wait for it "
+            "(rerunning the same command then resumes) or use another --root"
+        ) from None
+    return f
 
 
 @handle_errors
@@ -111,18 +146,9 @@ def sweep(
     as_json: JsonOpt = False,
 ) -> None:
     """Expand a grid of settings × seeds into runs, run them, and print one results table."""
-    import threading
-
     from geoworld_cli.config import load_recipe
-    from geoworld_cli.errors import ConfigError, StageFailed
-    from geoworld_cli.run.atomic import atomic_write_json, atomic_write_text
-    from geoworld_cli.run.sweep import (
-        RECIPE_FILE,
-        STATE_FILE,
-        spec_from,
-        stage_command,
-        toml_text,
-    )
+    from geoworld_cli.errors import ConfigError
+    from geoworld_cli.run.sweep import RECIPE_FILE, spec_from, stage_command
 
     if jobs is not None and not 1 <= jobs <= 256:
         raise ConfigError(f"--jobs {jobs}: expected an integer in [1, 256]")
@@ -151,6 +177,22 @@ def sweep(
         return
 
     spec.root.mkdir(parents=True, exist_ok=True)
+    root_lock = _lock_root(spec.root)  # before anything of the sweep is written
+    try:
+        _run_sweep(spec, plan, points, n_jobs, as_json)
+    finally:
+        root_lock.close()
+
+
+def _run_sweep(spec: Any, plan: list[dict[str, Any]], points: list, n_jobs: int, as_json: bool):
+    """Run every point's stages (``n_jobs`` runs at a time), then the table."""
+    import threading
+    import time
+
+    from geoworld_cli.errors import StageFailed
+    from geoworld_cli.run.atomic import atomic_write_json, atomic_write_text
+    from geoworld_cli.run.sweep import RECIPE_FILE, STATE_FILE, toml_text
+
     state_lock = threading.Lock()
     state: dict[str, Any] = {
         "root": str(spec.root),
@@ -174,7 +216,15 @@ def sweep(
         atomic_write_text(run / RECIPE_FILE, toml_text(spec.run_recipe(point)))
         save(item["name"], status="running")
         for cmd in item["cmds"]:
-            code = _run_in_process(cmd) if n_jobs == 1 else _run_subprocess(cmd, run / "sweep.log")
+            waited = 0.0
+            while True:
+                code = (
+                    _run_in_process(cmd) if n_jobs == 1 else _run_subprocess(cmd, run / "sweep.log")
+                )
+                if code != 3 or waited >= BUSY_WAIT_S:
+                    break
+                time.sleep(0.5)  # busy: wait for the process holding the stage to end
+                waited += 0.5
             if code == 130:
                 raise KeyboardInterrupt
             if code != 0:

@@ -49,3 +49,10 @@ def test_the_entry_module_imports_nothing_of_the_cli():
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
+
+
+def test_the_sweep_and_the_entry_point_agree_on_the_parent_variable():
+    from geoworld_cli.cli import sweep
+    from geoworld_cli.entry import DIE_WITH_PARENT_ENV
+
+    assert sweep.DIE_WITH_PARENT_ENV == DIE_WITH_PARENT_ENV

@@ -63,8 +63,6 @@ def _run_subprocess(args: list[str], log: Path) -> int:
     import subprocess
     import sys
 
-    from geoworld_cli.entry import DIE_WITH_PARENT_ENV
-
     env = {**os.environ, DIE_WITH_PARENT_ENV: str(os.getpid())}
     with open(log, "a", encoding="utf-8") as f:
         proc = subprocess.run(
@@ -76,6 +74,9 @@ def _run_subprocess(args: list[str], log: Path) -> int:
     return proc.returncode
 
 
+#: Read by ``geoworld_cli/entry.py`` (same name there; that module imports nothing, and
+#: importing it here would close an import circle through the app).
+DIE_WITH_PARENT_ENV = "GEOWORLD_DIE_WITH_PARENT"
 #: Name of the sweep root's lock file (held while a sweep runs on that root).
 ROOT_LOCK = ".sweep.lock"
 #: How long a stage that is busy (exit 3: e.g. the stage of a sweep killed a moment ago, still

@@ -103,6 +103,10 @@ class DemoConfig:
         for h in self.horizons or []:
             check(1 <= h <= 8, "horizons", self.horizons, "plan lengths in 1..8")
         check(self.seeds is None or 1 <= self.seeds <= 10, "seeds", self.seeds, "1..10 seeds")
+        if self.order_marks is not None:
+            from geoworld_cli.world.world import MAX_ORDER_MARKS
+
+            check_between(self.order_marks, "order_marks", 0, MAX_ORDER_MARKS)
         for key in ("sft_steps", "grl_steps", "samples", "elites", "iterations"):
             v = getattr(self, key)
             check(v is None or v >= 1, key, v, "a positive integer")

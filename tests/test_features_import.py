@@ -610,3 +610,15 @@ def test_a_newline_in_a_file_name_gives_one_line(tmp_path, data_root):
     assert r.exit_code == 0, r.output
     fails = FeatureStore.open(tmp_path / "run" / "extract").failed_videos
     assert "x\\n_v_a1.npy: not a NumPy" in fails["v_a1"] and "\n" not in fails["v_a1"]
+
+
+def test_dict_keys_in_a_failure_reason_are_bounded(tmp_path):
+    """A dict without features names its keys, each cut short: the reason stays one short line
+    (10 keys of 60,000 characters gave a 200 KB reason quoting the file)."""
+    path = tmp_path / "100_v_a1.npy"
+    path.write_bytes(pickle.dumps({f"k{i}" * 30_000 + "\n": i for i in range(10)}, protocol=2))
+    with pytest.raises(FeatureFileError) as e:
+        read_feature_file(path, "auto")
+    reason = str(e.value)
+    assert len(reason) < len(str(path)) + 500 and "\n" not in reason, reason
+    assert "no 'frames_features'" in reason and "and 2 more" in reason

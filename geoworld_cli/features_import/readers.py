@@ -218,8 +218,12 @@ def _features_of(obj: Any, path: Path) -> tuple[Any, bool]:
         arrays = [k for k, v in obj.items() if isinstance(v, np.ndarray)]
         if len(arrays) == 1:
             return obj[arrays[0]], True
-        keys = ", ".join(sorted(str(k) for k in obj)[:8])
-        raise FeatureFileError(f"{path}: no 'frames_features' in the file's dict (keys: {keys})")
+        # keys are the file's content: at most 8, each cut to 40 characters
+        keys = ", ".join(_short(k, 40) for k in sorted(str(k) for k in obj)[:8])
+        more = f" and {len(obj) - 8:,} more" if len(obj) > 8 else ""
+        raise FeatureFileError(
+            f"{path}: no 'frames_features' in the file's dict (keys: {keys}{more})"
+        )
     return obj, False
 
 
@@ -262,6 +266,6 @@ def _shape_text(shape: tuple) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _short(e: BaseException, limit: int = 200) -> str:
+def _short(e: object, limit: int = 200) -> str:
     text = " ".join(str(e).split()) or type(e).__name__
     return text if len(text) <= limit else text[: limit - 3] + "..."

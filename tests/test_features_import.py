@@ -622,3 +622,19 @@ def test_dict_keys_in_a_failure_reason_are_bounded(tmp_path):
     reason = str(e.value)
     assert len(reason) < len(str(path)) + 500 and "\n" not in reason, reason
     assert "no 'frames_features'" in reason and "and 2 more" in reason
+
+
+def test_npz_member_inflating_past_the_bound_is_refused_before_reading(tmp_path, monkeypatch):
+    """An .npz whose member inflates past MAX_MEMBER_BYTES (a 14 MB file can hold a 3 GB
+    member of zeros): refused from the zip's declared size before anything is inflated (it
+    allocated up to the whole member before). The bound is lowered here to keep the test fast."""
+    from geoworld_cli.features_import import readers
+
+    assert readers.MAX_MEMBER_BYTES == 256 << 20
+    monkeypatch.setattr(readers, "MAX_MEMBER_BYTES", 1 << 20)
+    path = tmp_path / "v_a1.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("frames_features.npy", b"\0" * (2 << 20))
+    assert path.stat().st_size < 100_000  # a small file
+    with pytest.raises(FeatureFileError, match=r"inflates to 2,097,152 bytes, more than 1,048"):
+        read_feature_file(path, "auto")

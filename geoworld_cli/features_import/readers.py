@@ -47,6 +47,10 @@ FORMAT_DIM: dict[str, int | None] = {"crosstask": 3200, "s3d": 512, "generic": N
 #: Keys under which a dict / archive may hold the features (``frames_features``: PDPP / P3IV).
 FEATURE_KEYS = ("frames_features", "features")
 
+#: Most bytes one ``.npz`` member may inflate to (a compressed member is not bounded by the
+#: file's size; an hour of 3200-d float32 features is 46 MB).
+MAX_MEMBER_BYTES = 256 << 20
+
 NPY_MAGIC = b"\x93NUMPY"
 ZIP_MAGIC = b"PK\x03\x04"
 PARQUET_MAGIC = b"PAR1"
@@ -160,6 +164,12 @@ def _load(data: bytes, container: str) -> tuple[Any, str]:
                     f", none named {' or '.join(FEATURE_KEYS)}"
                 )
             key = named[0] if named else next(iter(members))
+            size = z.getinfo(members[key]).file_size  # zipfile reads no more than this
+            if size > MAX_MEMBER_BYTES:
+                raise FeatureFileError(
+                    f"npz member {_short(members[key], 60)} inflates to {size:,} bytes, more "
+                    f"than {MAX_MEMBER_BYTES:,} (a feature array is a few MB)"
+                )
             with z.open(members[key]) as f:
                 arr, _ = _read_npy(io.BytesIO(f.read()))
             return {key: arr}, "npz"

@@ -638,3 +638,13 @@ def test_npz_member_inflating_past_the_bound_is_refused_before_reading(tmp_path,
     assert path.stat().st_size < 100_000  # a small file
     with pytest.raises(FeatureFileError, match=r"inflates to 2,097,152 bytes, more than 1,048"):
         read_feature_file(path, "auto")
+
+
+def test_a_second_past_2_to_the_53_is_a_failure_row(tmp_path, data_root):
+    """An int64 second beyond float64's exact range was an Arrow cast error (exit 1)."""
+    for name, value in {"huge": 2**62, "min": -(2**63)}.items():
+        path = tmp_path / f"{name}.parquet"
+        pq.write_table(table_of(second=lambda c, v=value: with_value(c, 2, v)), path)
+        run_extract(RunDir(tmp_path / name), config(data_root, path))
+        fails = FeatureStore.open(tmp_path / name / "extract").failed_videos
+        assert "rows cover seconds" in fails["v_a1"] and "vb" not in fails, fails

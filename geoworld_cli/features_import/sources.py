@@ -204,8 +204,9 @@ def _load_table(path: Path, wanted: set[str]) -> dict[str, np.ndarray | str]:
     table = table.filter(pc.is_in(table.column("video_id"), value_set=pa.array(sorted(wanted))))
     table = table.sort_by([("video_id", "ascending"), ("second", "ascending")])
     vids = np.asarray(table.column("video_id").to_pylist(), dtype=object)
-    # as float64: a null second reads as NaN (refused below with the video's other faults)
-    seconds = table.column("second").cast(pa.float64()).to_numpy(zero_copy_only=False)
+    # as float64: a null second reads as NaN (refused below with the video's other faults);
+    # unsafe: an integer past 2^53 rounds (it is no valid second either way) instead of raising
+    seconds = table.column("second").cast(pa.float64(), safe=False).to_numpy(zero_copy_only=False)
     feats = table.column("feature").combine_chunks()
     null_rows = feats.is_null().to_numpy(zero_copy_only=False)
     if pa.types.is_fixed_size_list(feats.type):

@@ -25,7 +25,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
     c = COUNTS
     terminalreporter.write_line(
         f"geoworld fault suite: {c.inputs_tried} inputs tried, {c.clean_errors} clean errors, "
-        f"{c.accepted} accepted, {c.tracebacks} tracebacks, {c.data_lost} data lost; "
+        f"{c.accepted} accepted, {c.tracebacks} tracebacks, {c.crashes} crashes or hangs, "
+        f"{c.data_lost} data lost; "
         f"{c.faults_injected} faults injected, {c.resumed_equal} resumed equal"
     )
     for line in c.failures[:20]:

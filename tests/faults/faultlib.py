@@ -5,6 +5,8 @@ and classifies the outcome:
 
 * ``clean``: the expected exit code, a one-line ``error: ...`` message, no traceback;
 * ``traceback``: an exception escaped (or ``Traceback`` was printed) — always a bug;
+* ``crash``: a child process running hostile input died (a signal, the memory cap) or hung
+  past its timeout (``isolated.py``) — always a bug;
 * ``data lost``: a check of the data around the command failed (files outside the output,
   user files deleted, a resumed run that differs from an uninterrupted one).
 
@@ -36,6 +38,7 @@ class Counts:
     data_lost: int = 0
     faults_injected: int = 0
     resumed_equal: int = 0
+    crashes: int = 0
     failures: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -47,6 +50,7 @@ class Counts:
             "data_lost": self.data_lost,
             "faults_injected": self.faults_injected,
             "resumed_equal": self.resumed_equal,
+            "crashes": self.crashes,
             "failures": self.failures[:50],
         }
 

@@ -155,7 +155,9 @@ def assert_one_line_error(res, lines, *needles: str) -> None:
         ("root = 5", "root = 5; expected a folder path"),
         ('root = "R"\nfrom = 5', "from = 5; expected a folder path"),
         ('root = "R"\ngrid = 5', "grid = 5; expected a table"),
-        ('root = "R"\nstages = 5\nseeds = 2', "stages = 5; expected a list of stage names"),
+        ('root = "R"\nstages = 5\nseeds = 2', "stages = 5; expected a non-empty list of stage"),
+        # an empty list ran nothing and reported every run "done" (found by the fault suite)
+        ('root = "R"\nstages = []\nseeds = 2', "stages = []; expected a non-empty list"),
         ('root = "R"\nseeds = 3.5', "seeds = 3.5; expected a count"),
         ('root = "R"\nseeds = 2\njobs = "x"', "jobs = 'x'; expected an integer in [1, 256]"),
         ('root = "R"\nseeds = true', "seeds = True; expected a count"),

@@ -312,9 +312,11 @@ def spec_from(
         )
     if stages is None and "stages" in table:
         need(
-            isinstance(table["stages"], list) and all(isinstance(x, str) for x in table["stages"]),
+            isinstance(table["stages"], list)
+            and bool(table["stages"])
+            and all(isinstance(x, str) for x in table["stages"]),
             "stages",
-            'a list of stage names, e.g. ["sft", "plan"]',
+            'a non-empty list of stage names, e.g. ["sft", "plan"]',
         )
     stage_list = list(stages or table.get("stages", STAGES))
     bad = [s for s in stage_list if s not in STAGES]

@@ -316,3 +316,16 @@ def test_sft_rerun_over_damaged_metrics_is_one_line(tmp_path, base_run, damage):
     assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
     assert len(lines) == 1 and lines[0].startswith(f"error: {metrics}:line "), lines
     assert (tmp_path / "run" / "sft" / "model.safetensors").read_bytes() == model
+
+
+def test_loss_terms_of_a_hostile_log_are_bounded():
+    """A metrics.jsonl line with a 1 MB key (or thousands of keys) hung the plot drawing one
+    panel per key; found by the generated fault suite."""
+    from geoworld_cli.analysis.curves import MAX_LOSS_TERMS, MAX_TERM_NAME
+
+    rec = {"split": "train", "step": 2, "loss": 1.0, "k" * 1_000_000: 1.0}
+    assert loss_terms([rec]) == ["loss"]
+    many = {"split": "train", "step": 2, "loss": 1.0, **{f"t{i:05d}": 1.0 for i in range(5000)}}
+    terms = loss_terms([many])
+    assert len(terms) == MAX_LOSS_TERMS and terms[:2] == ["loss", "t00000"]
+    assert loss_terms([{"step": 1, "x" * MAX_TERM_NAME: 2.0}]) == ["x" * MAX_TERM_NAME]

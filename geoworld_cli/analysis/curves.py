@@ -93,15 +93,22 @@ def series(records: list[dict[str, Any]], split: str, key: str) -> tuple[list[in
     return [s for s, _ in pts], [v for _, v in pts]
 
 
+#: A metrics.jsonl is not trusted: loss terms are names of at most this many characters, and
+#: at most MAX_LOSS_TERMS panels are drawn (a 1 MB key or thousands of keys hung the plot).
+MAX_TERM_NAME = 64
+MAX_LOSS_TERMS = 24
+
+
 def loss_terms(records: list[dict[str, Any]]) -> list[str]:
-    """Loss-like keys (``loss`` first, then the others alphabetically) of train or val records."""
+    """Loss-like keys (``loss`` first, then the others alphabetically) of train or val records
+    (names of at most MAX_TERM_NAME characters; the first MAX_LOSS_TERMS of them)."""
     keys = {
         k
         for r in records
         for k, v in r.items()
-        if k not in NOT_LOSSES and k not in OWN_PANELS and _finite(v)
+        if k not in NOT_LOSSES and k not in OWN_PANELS and len(k) <= MAX_TERM_NAME and _finite(v)
     }
-    return sorted(keys, key=lambda k: (k != "loss", k))
+    return sorted(keys, key=lambda k: (k != "loss", k))[:MAX_LOSS_TERMS]
 
 
 def plot_curves(runs: list[dict[str, Any]], path: Path, title: str) -> Path:

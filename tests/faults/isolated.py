@@ -28,6 +28,7 @@ CHILD = r"""
 import hashlib, json, resource, signal, sys
 cap, per_case = int(sys.argv[1]), int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+exec(sys.argv[3])  # the caller's setup (e.g. a stand-in module), before the CLI is imported
 from typer.testing import CliRunner
 from geoworld_cli.cli.app import app
 runner = CliRunner()
@@ -74,14 +75,19 @@ class CaseResult:
 
 
 def run_isolated(
-    cases: list[dict], cap: int = 3 << 30, per_case: int = 60, batch_timeout: float = 900
+    cases: list[dict],
+    cap: int = 3 << 30,
+    per_case: int = 60,
+    batch_timeout: float = 900,
+    setup: str = "",
 ) -> dict[str, CaseResult]:
-    """case id -> CaseResult; ``cases``: [{"id", "args", "read"?, "fmt"?}, ...]."""
+    """case id -> CaseResult; ``cases``: [{"id", "args", "read"?, "fmt"?}, ...]; ``setup``:
+    Python run in the child before the CLI is imported."""
     results: dict[str, CaseResult] = {}
     todo = [dict(c, args=[str(a) for a in c["args"]]) for c in cases]
     while todo:
         proc = subprocess.run(
-            [sys.executable, "-c", CHILD, str(cap), str(per_case)],
+            [sys.executable, "-c", CHILD, str(cap), str(per_case), setup],
             input=json.dumps(todo),
             capture_output=True,
             text=True,
@@ -128,7 +134,8 @@ def count_crash(res: CaseResult, label: str) -> None:
 
 
 def snapshot(*roots: Path, skip: tuple[Path, ...] = ()) -> dict[str, tuple]:
-    """path -> (kind, size, mtime_ns, content hash) of everything under ``roots``."""
+    """path -> (kind, size, mtime_ns, content hash) of everything under ``roots`` (folders by
+    kind only: their own entries are compared)."""
     import hashlib
     import os
 
@@ -146,7 +153,10 @@ def snapshot(*roots: Path, skip: tuple[Path, ...] = ()) -> dict[str, tuple]:
                 if os.path.isfile(p) and not os.path.islink(p):
                     with open(p, "rb") as f:
                         digest = hashlib.sha256(f.read()).hexdigest()
-                seen[p] = (st.st_mode >> 12, st.st_size, st.st_mtime_ns, digest)
+                if os.path.isdir(p) and not os.path.islink(p):  # entries are compared
+                    seen[p] = (st.st_mode >> 12, 0, 0, "")
+                else:
+                    seen[p] = (st.st_mode >> 12, st.st_size, st.st_mtime_ns, digest)
     return seen
 
 

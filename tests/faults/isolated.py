@@ -25,7 +25,11 @@ from faultlib import REPO, Outcome
 MARK = "@@geoworld-case "
 
 CHILD = r"""
-import hashlib, json, resource, signal, sys
+import ctypes, hashlib, json, resource, signal, sys
+try:  # end with the test run (PR_SET_PDEATHSIG), so an interrupted pytest leaves no child
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+except (OSError, AttributeError):
+    pass
 cap, per_case = int(sys.argv[1]), int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 exec(sys.argv[3])  # the caller's setup (e.g. a stand-in module), before the CLI is imported

@@ -39,6 +39,8 @@ WRONG = {
     "table": "{ a = 1 }",
     "datetime": "1979-05-27T07:32:00Z",
 }
+#: The wrong values tried as grid values (each field's type errors; the base table tries all).
+GRID_VALUES = ("huge-int", "float", "nan", "str", "bool", "nested-list")
 #: Which of WRONG each [sweep] key may accept (then the dry run may pass).
 SWEEP_KEYS = {
     "root": {"str", "nan-str"},
@@ -176,8 +178,8 @@ def test_every_stage_field_with_every_wrong_type(probe, tmp_path, where):
     (tmp_path / "recipes").mkdir()
     for stage, field, type_text in stage_fields():
         for name, value in WRONG.items():
-            if where == "grid" and name in ("table", "datetime", "empty-list"):
-                continue  # the same values as the base table's; grid lists of them below
+            if where == "grid" and name not in GRID_VALUES:
+                continue  # the base table's cases check the same config fields
             cid = f"{where}-{stage}.{field}-{name}"
             path = tmp_path / "recipes" / f"{cid}.toml"
             text = recipe(tmp_path / "root", "")

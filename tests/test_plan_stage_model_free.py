@@ -131,6 +131,9 @@ def test_bounds_pick_the_best_model_free_row_and_the_gap_closed_is_hand_computed
     assert b["gap_closed"]["GeoWorld SFT+GRL"]["3"] == pytest.approx((60 - 40) / (80 - 40))
     assert b["gap_closed"]["GeoWorld SFT+GRL"]["4"] == pytest.approx((15 - 20) / (60 - 20))
     assert set(b["gap_closed"]) == {"GeoWorld SFT+GRL"}  # model rows only
+    # no gap to close (the ceiling within MIN_GAP of the best model-free row): no share
+    entries[-2]["horizons"]["3"]["sr"] = 40.5
+    assert table_bounds([], entries, [3])["gap_closed"]["GeoWorld SFT+GRL"]["3"] is None
 
 
 def test_evaluate_writes_the_bounds_section(tmp_path, base):  # noqa: F811

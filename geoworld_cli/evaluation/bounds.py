@@ -15,7 +15,9 @@ Per horizon T, from the report's entries (``aggregate.group_entry``):
   sequences reaching the same goal. Reported per candidate set: all actions (what CEM searches
   by default) and the task's actions (``--restrict-to-task``);
 - **gap closed** of a row with a world model: (row SR − best model-free SR) / (ceiling SR −
-  best model-free SR); None when either is missing or the ceiling is not above the baseline.
+  best model-free SR); None when either is missing or the ceiling is less than
+  :data:`MIN_GAP` SR points above the baseline (there is no gap to close: a ratio over a
+  fraction of a point would only amplify noise).
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ from typing import Any
 
 from geoworld_cli.evaluation.gather import CEILING_METHOD, MODEL_FREE_BASELINES
 from geoworld_cli.run.artifacts import SUMMARY_FILE
+
+#: Smallest ceiling − best model-free gap (SR points) over which a share is reported.
+MIN_GAP = 1.0
 
 
 def _sr(entry: dict[str, Any], h: int) -> float | None:
@@ -77,7 +82,7 @@ def table_bounds(groups: list, entries: list[dict[str, Any]], horizons: list[int
             if e["checkpoint"] == "none" or sr is None:
                 continue
             share = None
-            if best is not None and ceiling is not None and ceiling["sr"] > best["sr"]:
+            if best is not None and ceiling is not None and ceiling["sr"] - best["sr"] >= MIN_GAP:
                 share = (sr - best["sr"]) / (ceiling["sr"] - best["sr"])
             gaps.setdefault(e["label"], {})[str(h)] = share
     return {"horizons": per_h, "gap_closed": gaps}
@@ -116,7 +121,8 @@ def render_bounds(report: dict[str, Any]) -> list[str]:
         lines += [
             "",
             "Share of the gap closed: (row SR − best model-free SR) / (ceiling SR − best "
-            "model-free SR); below 0 the row is under the best model-free planner.",
+            "model-free SR); below 0 the row is under the best model-free planner; – where "
+            f"the ceiling is less than {MIN_GAP:g} SR point above the best model-free planner.",
             "",
             "| Method | " + " | ".join(f"T={h}" for h in hs) + " |",
             "|---|" + "---:|" * len(hs),

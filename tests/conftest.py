@@ -13,6 +13,7 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 # GEOWORLD_KEEP_STALE_CODE=1 while re-planning old runs), which must not change a test's outcome;
 # a test that needs one sets it itself.
 GEOWORLD_BEHAVIOUR_ENV = (
+    "GEOWORLD_DIE_WITH_PARENT",
     "GEOWORLD_EXTRACT_KILL_AFTER_PARTS",
     "GEOWORLD_KEEP_STALE_CODE",
     "GEOWORLD_QUIET",

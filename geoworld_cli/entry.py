@@ -15,7 +15,6 @@ INTERRUPTED = "interrupted; rerun the same command to resume\n"
 #: Set by ``geoworld sweep --jobs N`` to its pid for the stage processes it starts: they die
 #: with it (a ``kill -9`` of the sweep leaves no stage running on).
 DIE_WITH_PARENT_ENV = "GEOWORLD_DIE_WITH_PARENT"
-PR_SET_PDEATHSIG = 1
 
 
 def die_with_parent() -> None:
@@ -26,18 +25,9 @@ def die_with_parent() -> None:
     parent = os.environ.pop(DIE_WITH_PARENT_ENV, None)
     if not parent:
         return
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import ctypes.util
-        import signal
+    from geoworld_cli.world.workers import tie_to_parent  # standard library only
 
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):  # pragma: no cover - no usable libc
-            pass
-    if str(os.getppid()) != parent:  # the parent died before the guard was set
-        os._exit(1)
+    tie_to_parent(int(parent) if parent.isdigit() else -1)  # not a pid: no parent matches
 
 
 def main() -> None:

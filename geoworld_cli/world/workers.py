@@ -28,15 +28,22 @@ class ParentWatch:
 
     @staticmethod
     def install(parent_pid: int) -> None:
-        if sys.platform.startswith("linux"):
-            try:
-                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-                libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-            except (OSError, AttributeError):  # pragma: no cover - no usable libc
-                pass
-        if os.getppid() != parent_pid:  # the parent died before the guard was set
-            os._exit(1)
+        tie_to_parent(parent_pid)
         threading.Thread(target=_watch, args=(parent_pid,), daemon=True).start()
+
+
+def tie_to_parent(parent_pid: int) -> None:
+    """Linux: ask the kernel to kill this process when its parent dies (``prctl``); everywhere:
+    exit at once if the parent ``parent_pid`` has died already (this process was
+    re-parented). Standard library only, so the console entry point can use it."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no usable libc
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the guard was set
+        os._exit(1)
 
 
 def _watch(parent_pid: int) -> None:

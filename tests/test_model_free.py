@@ -189,8 +189,7 @@ def test_oracle_with_prior_ties_is_the_most_likely_goal_reaching_sequence(tmp_pa
 def test_oracle_planner_takes_a_prior(tmp_path):
     world, _ = tiny_world(tmp_path)
     prior = TransitionPrior.fit([[3, 0, 4, 1, 2]], world.num_actions, 0.01)
-    planner = OraclePlanner(world)
-    planner.prior = (prior.start.log().tolist(), prior.transition.log().tolist())
+    planner = OraclePlanner(world, prior=prior)
     ep = Ep("vB", 5, video_id="vB", segment_indices=(0, 1, 2, 3, 4))
     plans = planner.plan([ep])
     # several orders reach vB's goal; the prior (fitted on vB's order) picks vB's

@@ -84,12 +84,9 @@ def build_cem(ctx: PlannerContext):
     )
     prior_cost = proposal = None
     if cfg.uses_prior or cfg.uses_proposals:
-        from geoworld_cli.planning.prior import fit_from_dataset
-
-        prior = fit_from_dataset(ctx.ds, cfg.prior_smoothing, cfg.prior_start)
+        prior = fitted_prior(ctx)
         prior_cost = prior.cost if cfg.uses_prior else None
         proposal = prior.sample if cfg.uses_proposals else None
-        ctx.info["prior"] = prior.to_dict()
     return CEMPlanner(
         ctx.model,
         ctx.states,
@@ -192,8 +189,9 @@ def oracle_inputs(extract_dir: Path) -> dict[str, Path]:
     return {"world": folder / WORLD_FILE, "states": folder / STATES_FILE}
 
 
-def oracle_planner(cfg, ds, num_actions: int):
-    """The oracle of ``ds``'s true world (ConfigError / DataError when it has none)."""
+def oracle_planner(cfg, ds, num_actions: int, prior=None):
+    """The oracle of ``ds``'s true world (ConfigError / DataError when it has none); ``prior``
+    (a ``TransitionPrior``) breaks the ties among goal-reaching sequences."""
     from geoworld_cli.planning.baselines import OraclePlanner
     from geoworld_cli.world.world import WORLD_FILE, World
 
@@ -217,15 +215,12 @@ def oracle_planner(cfg, ds, num_actions: int):
             "actions",
             f"{world.num_actions} actions, but the dataset vocabulary has {num_actions}",
         )
-    return OraclePlanner(world, cfg.restrict_to_task, cfg.oracle_max_states)
+    return OraclePlanner(world, cfg.restrict_to_task, cfg.oracle_max_states, prior)
 
 
 def build_oracle(ctx: PlannerContext):
-    planner = oracle_planner(ctx.cfg, ctx.ds, ctx.num_actions)
-    if ctx.cfg.oracle_ties == "prior":
-        prior = fitted_prior(ctx)
-        planner.prior = (prior.start.log().tolist(), prior.transition.log().tolist())
-    return planner
+    prior = fitted_prior(ctx) if ctx.cfg.oracle_ties == "prior" else None
+    return oracle_planner(ctx.cfg, ctx.ds, ctx.num_actions, prior)
 
 
 def build_chain(ctx: PlannerContext):

@@ -9,7 +9,9 @@
 #   pipelines/standin_calibrate.sh CROSSTASK_DIR [ROOT] [MAX_VIDEOS] [LEVEL ...]
 #   e.g. pipelines/standin_calibrate.sh path/to/crosstask runs/standin-cal 1200 0 0.25 0.5 0.75 1
 #
-# Env: VAL_FRACTION (0.25: the share of training videos held out), WORKERS (2), GEOWORLD
+# Env: ORDER_MARKS (unset: the stand-in default board; 0 = the order-hidden stand-in of the
+# first calibration table in docs/RESULTS.md), VAL_FRACTION (0.25: the share of training
+# videos held out), WORKERS (2), GEOWORLD
 # (the CLI, default `geoworld`), PYTHON (default `python`), MODEL_FREE=1 also plans endpoints,
 # sequence and chain on val. Rerunning resumes (synth and the stages skip finished work).
 set -euo pipefail
@@ -32,7 +34,7 @@ for L in $LEVELS; do
   D="$ROOT/nuisance-$L"
   $GEOWORLD synth --from-annotations "$SRC" --layout crosstask --out "$D/data" \
     --time-scale 0.5 --fps 2 --size 32 --step-seconds 1 2 --workers "${WORKERS:-2}" \
-    --max-videos "$MAX" --nuisance "$L"
+    --max-videos "$MAX" --nuisance "$L" ${ORDER_MARKS:+--order-marks "$ORDER_MARKS"}
   if [[ ! -f "$D/features.json" ]]; then
     $PYTHON "$HERE/standin_features.py" "$D/data" "$D/s3d" --run "$D/base" \
       --horizon 3 --horizon 4 > "$D/features.json.tmp"

@@ -14,7 +14,12 @@ from typer.testing import CliRunner
 from geoworld_cli.errors import ConfigError
 from geoworld_cli.world.nuisance import COMPONENTS
 from geoworld_cli.world.pipeline import content_hash, render_frames
-from geoworld_cli.world.presets import STAND_IN_NUISANCE, content_values, make_config
+from geoworld_cli.world.presets import (
+    STAND_IN_NUISANCE,
+    STAND_IN_ORDER_MARKS,
+    content_values,
+    make_config,
+)
 from geoworld_cli.world.procedural import plan_procedural
 from geoworld_cli.world.timeline import Timeline
 from geoworld_cli.world.world import EMPTY_SLOT, initial_state
@@ -65,12 +70,38 @@ def test_level_zero_renders_the_frames_of_main(difficulty):
 
 
 def test_level_zero_stand_in_renders_the_frames_of_main(shared_data):
-    cfg, jobs = _stand_in_jobs(shared_data, nuisance=0)
-    assert cfg.nuisance_level == 0.0
+    cfg, jobs = _stand_in_jobs(shared_data, nuisance=0, order_marks=0)
+    assert cfg.nuisance_level == 0.0 and cfg.order_mark_count == 0
     assert [_digest(render_frames(j, cfg.nuisance_level)) for j in jobs] == MAIN_FRAMES["standin"]
     default, _ = _stand_in_jobs(shared_data)
     assert default.nuisance_level == STAND_IN_NUISANCE > 0
     assert content_values(default)["nuisance"] == STAND_IN_NUISANCE
+
+
+def test_stand_ins_default_to_the_order_board_and_zero_restores_the_old_world(shared_data):
+    """A stand-in without --order-marks renders the calibrated board of STAND_IN_ORDER_MARKS
+    marks (recorded in its hash and world.json); --order-marks 0 is the stand-in of releases
+    before (no board, no key); the procedural world's default stays 0; rendering is a function
+    of the seed."""
+    from geoworld_cli.world.stand_in import plan_stand_in
+
+    default, jobs = _stand_in_jobs(shared_data, nuisance=0)
+    zero, zero_jobs = _stand_in_jobs(shared_data, nuisance=0, order_marks=0)
+    assert default.order_mark_count == STAND_IN_ORDER_MARKS > 0
+    assert content_values(default)["order_marks"] == STAND_IN_ORDER_MARKS
+    assert "order_marks" not in content_values(zero)
+    explicit, _ = _stand_in_jobs(shared_data, nuisance=0, order_marks=STAND_IN_ORDER_MARKS)
+    assert content_hash(explicit) == content_hash(default) != content_hash(zero)
+    # every initial state carries an empty board of K marks; without it, none
+    assert all(len(j.timeline.initial[2]) == STAND_IN_ORDER_MARKS for j in jobs)
+    assert all(len(j.timeline.initial[2]) == 0 for j in zero_jobs)
+    world = plan_stand_in(default).world
+    assert all(len(t["initial_state"]["marks"]) == STAND_IN_ORDER_MARKS for t in world["tasks"])
+    # the board is drawn: same timeline slots, different pixels; the same seed, the same bytes
+    a = render_frames(jobs[0], default.nuisance_level)
+    assert np.array_equal(a, render_frames(jobs[0], default.nuisance_level))
+    assert not np.array_equal(a, render_frames(zero_jobs[0], 0.0))
+    assert make_config({"preset": "test", "out": "x"}).order_mark_count == 0
 
 
 def test_the_neutral_level_is_not_hashed():

@@ -65,7 +65,7 @@ ADDED_SINCE = {
         "sequence_steps": 600,
         "sequence_hidden": 256,
     },
-    "SynthConfig": {"order_marks": 0, "hierarchy": 1, "nuisance": None},
+    "SynthConfig": {"order_marks": None, "hierarchy": 1, "nuisance": None},
     "DemoConfig": {"order_marks": None, "threads": 2, "hierarchy": None},
 }
 

@@ -70,11 +70,18 @@ NON_CONTENT_KEYS = ("out", "workers")
 NEUTRAL_KEYS = {"order_marks": 0, "hierarchy": 1, "nuisance": 0.0}
 #: The nuisance level of stand-in videos (``--from-annotations``) when ``--nuisance`` is not
 #: given: calibrated on CrossTask validation episodes of training videos so that Retrieval
-#: plans near the real benchmark's published row (docs/RESULTS.md, "Calibrated stand-in":
-#: 5.83 / 2.76 SR at T = 3 / 4 on val of a 1,200-video subset, 0.4 gave 8.63 / 4.89; the
-#: full split's four times larger retrieval database puts 0.5 nearest 8.05 / 3.95).
+#: plans near the real benchmark's published row 8.05 / 3.95 SR at T = 3 / 4 (docs/RESULTS.md,
+#: "Calibrated stand-in"): on val of the full training split 7.71 / 3.84 without order marks
+#: and 9.6 / 4.8 with the default board below (a 1,200-video subset gave 5.83 / 2.76 at 0.5
+#: and 8.63 / 4.89 at 0.4).
 #: The procedural world's default stays 0 (its difficulty levels already set its nuisance).
 STAND_IN_NUISANCE = 0.5
+#: The order-mark board of stand-in videos when ``--order-marks`` is not given: the last 6
+#: steps show on the goal frame, as in the procedural presets (the order-visible world).
+#: Chosen on the same validation episodes: with it the learned sequence model plans at 35.3 /
+#: 23.5 SR (the published model-free neighbourhood, PDPP 37.20 / 21.48), without it at 19.9 /
+#: 10.3 while E[1/n] caps an order-blind energy. The procedural world's default stays 0.
+STAND_IN_ORDER_MARKS = 6
 #: Frame sizes whose videos decord 0.6 opens but cannot batch-decode (``get_batch`` fails with
 #: "DECORDArrayCopyFromTo: The size must exactly match"); measured over every even size 16..256.
 DECORD_BAD_SIZES = (16, 24, 48, 72)
@@ -166,12 +173,13 @@ class SynthConfig:
         "With --from-annotations: multiply every time by this (a 3-minute video becomes "
         "18 s at 0.1).",
     )
-    order_marks: int = setting(
-        0,
+    order_marks: int | None = setting(
+        None,
         "Order-visible world: the last K steps each leave a mark (which operation, on which "
         "slot) on a board along the top of the frame, so a goal frame shows the order of its "
-        "last K steps. 0 (default) = today's world, where steps on different slots commute "
-        "and the goal hides their order; K >= T makes the order of a T-step episode visible.",
+        "last K steps. 0 = today's world, where steps on different slots commute and the goal "
+        "hides their order; K >= T makes the order of a T-step episode visible. Default: "
+        f"{STAND_IN_ORDER_MARKS} with --from-annotations (the calibrated stand-in), 0 otherwise.",
     )
     hierarchy: int = setting(
         1,
@@ -223,7 +231,12 @@ class SynthConfig:
         check(0 <= self.workers <= 64, "workers", self.workers, "0 (one per CPU) .. 64")
         check(0 < self.time_scale <= 10, "time_scale", self.time_scale, "in (0, 10]")
         check(
-            isinstance(self.order_marks, int) and 0 <= self.order_marks <= MAX_ORDER_MARKS,
+            self.order_marks is None
+            or (
+                isinstance(self.order_marks, int)
+                and not isinstance(self.order_marks, bool)
+                and 0 <= self.order_marks <= MAX_ORDER_MARKS
+            ),
             "order_marks",
             self.order_marks,
             f"an integer in 0..{MAX_ORDER_MARKS} (0 = no order marks)",
@@ -261,6 +274,14 @@ class SynthConfig:
         if self.nuisance is not None:
             return float(self.nuisance)
         return STAND_IN_NUISANCE if self.from_annotations is not None else 0.0
+
+    @property
+    def order_mark_count(self) -> int:
+        """The order marks rendered: ``order_marks``, else :data:`STAND_IN_ORDER_MARKS` for a
+        stand-in and 0 for the procedural world."""
+        if self.order_marks is not None:
+            return int(self.order_marks)
+        return STAND_IN_ORDER_MARKS if self.from_annotations is not None else 0
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -300,11 +321,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 def content_values(cfg: SynthConfig) -> dict[str, Any]:
     """The JSON values of ``cfg`` that define the dataset's content: every option but
     :data:`NON_CONTENT_KEYS`, and the :data:`NEUTRAL_KEYS` only where they are not neutral
-    (``nuisance`` as the level rendered: a stand-in's default is recorded as its number)."""
+    (``nuisance`` and ``order_marks`` as rendered: a stand-in's defaults are recorded as their
+    numbers)."""
     from geoworld_cli.run.fingerprint import to_jsonable
 
     values = {k: v for k, v in to_jsonable(cfg).items() if k not in NON_CONTENT_KEYS}
     values["nuisance"] = cfg.nuisance_level  # the level rendered, default resolved
+    values["order_marks"] = cfg.order_mark_count
     for key, neutral in NEUTRAL_KEYS.items():
         if values.get(key) == neutral:
             values.pop(key)

@@ -209,7 +209,7 @@ def plan_procedural(cfg: SynthConfig) -> DatasetPlan:
                 if params.initial_variation
                 else g.initial
             )
-            initial = with_marks(initial, cfg.order_marks)
+            initial = with_marks(initial, cfg.order_mark_count)
             frames, n_frames = schedule(len(seq), cfg.fps, cfg.step_seconds, cfg.gap_seconds, rng)
             states = [initial]
             spans = []
@@ -282,7 +282,7 @@ def _world_document(
                 "family_name": g.family_name,
                 "actions": t.step_actions,
                 "step_names": t.step_names,
-                "initial_state": state_to_json(with_marks(g.initial, cfg.order_marks)),
+                "initial_state": state_to_json(with_marks(g.initial, cfg.order_mark_count)),
                 "initial_variation": cfg.difficulty_params.initial_variation,
                 "shared_prefix_macros": g.prefix,
                 "num_expansions": g.num_sequences(),

@@ -158,7 +158,8 @@ def plan_stand_in(cfg: SynthConfig) -> DatasetPlan:
     effects = assign_glyphs(num_actions, actions_of, cfg.slots, cfg.seed)
     task_ids = list(ds.tasks)
     scene = {
-        tid: task_scene(i, cfg.slots, cfg.seed, cfg.order_mark_count) for i, tid in enumerate(task_ids)
+        tid: task_scene(i, cfg.slots, cfg.seed, cfg.order_mark_count)
+        for i, tid in enumerate(task_ids)
     }
     scale, fps = cfg.time_scale, cfg.fps
     out_videos = Path(cfg.out) / "videos"  # type: ignore[arg-type]

@@ -46,6 +46,8 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
                 "detail": detail,
                 "started_at": rec.get("started_at"),
                 "duration_s": rec.get("duration_s"),
+                "peak_rss_mb": rec.get("peak_rss_mb"),
+                "peak_rss_scope": rec.get("peak_rss_scope"),
                 "config_hash": rec.get("config_hash"),
                 "version": rec.get("version"),
                 "code_version": rec.get("code_version"),
@@ -65,12 +67,16 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
     table.add_column("state", no_wrap=True)
     table.add_column("started (UTC)", no_wrap=True)
     table.add_column("duration", justify="right", no_wrap=True)
-    table.add_column("config", no_wrap=True)
+    table.add_column("peak RSS", justify="right", no_wrap=True)
+    wide = console.width >= 100  # the config hash only where it fits (always in --json)
+    if wide:
+        table.add_column("config", no_wrap=True)
     colours = {"up to date": "green", "stale": "yellow", "failed": "red", "running": "cyan"}
     notes = []
     for r in rows:
         colour = colours.get(r["state"], "magenta")
         dur = f"{r['duration_s']:.1f} s" if isinstance(r["duration_s"], int | float) else "-"
+        rss = _rss_cell(r["peak_rss_mb"], r["peak_rss_scope"])
         state = f"[{colour}]{r['state']}[/]"
         if r["detail"]:
             notes.append((r["stage"], colour, r["state"], r["detail"]))
@@ -78,11 +84,25 @@ def status(run: RunOpt = DEFAULT_RUN, as_json: JsonOpt = False) -> None:
         table.add_row(
             lit(r["stage"]),
             state,
-            (r["started_at"] or "-")[5:19].replace("T", " ") or "-",
+            (r["started_at"] or "-")[5:16].replace("T", " ") or "-",
             dur,
-            (r["config_hash"] or "-")[:8],
+            rss,
+            *([(r["config_hash"] or "-")[:8]] if wide else []),
         )
     console.print(table)
+    if any(r["peak_rss_scope"] == "process" for r in rows):
+        console.print(
+            "peak RSS marked * is the process's since it started (the stage's own peak could "
+            "not be read on this system), an upper bound of the stage's"
+        )
     # Reasons go below the table as wrapped sentences, readable in 80 columns.
     for i, (stage, colour, state, detail) in enumerate(notes, 1):
         console.print(f"\\[{i}] [bold]{lit(stage)}[/] [{colour}]{state}[/]: {escape(detail)}")
+
+
+def _rss_cell(mb, scope) -> str:
+    """The peak RSS of a stage's own process (render workers excluded); * = process peak."""
+    if not isinstance(mb, int | float) or isinstance(mb, bool):
+        return "-"
+    text = f"{mb / 1024:.2f} GB" if mb >= 1024 else f"{mb:.0f} MB"
+    return text + ("*" if scope == "process" else "")

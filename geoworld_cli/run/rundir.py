@@ -54,6 +54,8 @@ _RECORD_FIELDS: dict[str, tuple[type, ...]] = {
     "started_at": (str,),
     "ended_at": (str,),
     "duration_s": (int, float),
+    "peak_rss_mb": (int, float),
+    "peak_rss_scope": (str,),
     "error": (str,),
 }
 

@@ -19,6 +19,7 @@ from geoworld_cli import __version__
 from geoworld_cli.errors import GeoWorldError, RunError, StageFailed
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
+from geoworld_cli.run.memory import peak_rss_mb, reset_peak
 from geoworld_cli.run.provenance import code_version, input_record, keep_stale_code, provenance
 from geoworld_cli.run.rundir import READ_ONLY_ERRNOS, RunDir, now_iso
 
@@ -135,12 +136,15 @@ def _execute_locked(
     resolved = to_jsonable(cfg) if dataclasses.is_dataclass(cfg) else cfg
     atomic_write_json(run.path("config", f"{key}.json"), resolved)
     started = time.time()
+    stage_scope = reset_peak()
     run.update_record(
         key,
         status="running",
         started_at=now_iso(),
         ended_at=None,
         duration_s=None,
+        peak_rss_mb=None,
+        peak_rss_scope="stage" if stage_scope else "process",
         config_hash=chash,
         config=resolved,
         inputs=fps,
@@ -161,6 +165,7 @@ def _execute_locked(
                 status="interrupted" if interrupted else "failed",
                 ended_at=now_iso(),
                 duration_s=round(time.time() - started, 3),
+                peak_rss_mb=peak_rss_mb(stage_scope),
                 error=None if interrupted else (str(e) if is_user else f"{type(e).__name__}: {e}"),
                 traceback=None if is_user or interrupted else traceback.format_exc(limit=8),
             )
@@ -175,6 +180,7 @@ def _execute_locked(
         status="done",
         ended_at=now_iso(),
         duration_s=round(time.time() - started, 3),
+        peak_rss_mb=peak_rss_mb(stage_scope),
         outputs=sorted(
             _in_run(p, run.root)
             for p in out.rglob("*")

@@ -82,6 +82,8 @@ STAND_IN_NUISANCE = 0.5
 #: 23.5 SR (the published model-free neighbourhood, PDPP 37.20 / 21.48), without it at 19.9 /
 #: 10.3 while E[1/n] caps an order-blind energy. The procedural world's default stays 0.
 STAND_IN_ORDER_MARKS = 6
+#: The stand-in's defaults of the settings whose default depends on --from-annotations.
+STAND_IN_DEFAULTS = {"nuisance": STAND_IN_NUISANCE, "order_marks": STAND_IN_ORDER_MARKS}
 #: Frame sizes whose videos decord 0.6 opens but cannot batch-decode (``get_batch`` fails with
 #: "DECORDArrayCopyFromTo: The size must exactly match"); measured over every even size 16..256.
 DECORD_BAD_SIZES = (16, 24, 48, 72)
@@ -267,21 +269,23 @@ class SynthConfig:
     def difficulty_params(self) -> DifficultyParams:
         return DIFFICULTIES[self.difficulty]
 
+    def _rendered(self, key: str) -> Any:
+        """``key``'s value, else its stand-in default (:data:`STAND_IN_DEFAULTS`) for a stand-in
+        and its neutral value (:data:`NEUTRAL_KEYS`) for the procedural world."""
+        value = getattr(self, key)
+        if value is not None:
+            return value
+        return STAND_IN_DEFAULTS[key] if self.from_annotations is not None else NEUTRAL_KEYS[key]
+
     @property
     def nuisance_level(self) -> float:
-        """The nuisance level rendered: ``nuisance``, else :data:`STAND_IN_NUISANCE` for a
-        stand-in and 0 for the procedural world."""
-        if self.nuisance is not None:
-            return float(self.nuisance)
-        return STAND_IN_NUISANCE if self.from_annotations is not None else 0.0
+        """The nuisance level rendered (``nuisance`` or its default)."""
+        return float(self._rendered("nuisance"))
 
     @property
     def order_mark_count(self) -> int:
-        """The order marks rendered: ``order_marks``, else :data:`STAND_IN_ORDER_MARKS` for a
-        stand-in and 0 for the procedural world."""
-        if self.order_marks is not None:
-            return int(self.order_marks)
-        return STAND_IN_ORDER_MARKS if self.from_annotations is not None else 0
+        """The order marks rendered (``order_marks`` or its default)."""
+        return int(self._rendered("order_marks"))
 
 
 PRESETS: dict[str, dict[str, Any]] = {

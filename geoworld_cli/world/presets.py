@@ -80,7 +80,8 @@ STAND_IN_NUISANCE = 0.5
 #: steps show on the goal frame, as in the procedural presets (the order-visible world).
 #: Chosen on the same validation episodes: with it the learned sequence model plans at 35.3 /
 #: 23.5 SR (the published model-free neighbourhood, PDPP 37.20 / 21.48), without it at 19.9 /
-#: 10.3 while E[1/n] caps an order-blind energy. The procedural world's default stays 0.
+#: 10.3, and E[1/n] (the cap of an order-blind energy) is 82.4 / 70.0 against 43.0 / 13.1.
+#: The procedural world's default stays 0.
 STAND_IN_ORDER_MARKS = 6
 #: The stand-in's defaults of the settings whose default depends on --from-annotations.
 STAND_IN_DEFAULTS = {"nuisance": STAND_IN_NUISANCE, "order_marks": STAND_IN_ORDER_MARKS}

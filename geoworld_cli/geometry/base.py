@@ -62,6 +62,74 @@ def _safe_sqrt(sq: Tensor) -> Tensor:
     return torch.where(zero, torch.zeros_like(sq), torch.where(zero, 1.0, sq).sqrt())
 
 
+class _Asinh(torch.autograd.Function):
+    """asinh with the cheap forward of :func:`_asinh` and the derivative 1/sqrt(1 + z²)."""
+
+    @staticmethod
+    def forward(ctx, z: Tensor) -> Tensor:
+        ctx.save_for_backward(z)
+        a = z.abs()
+        big = a > 1e18
+        small = torch.where(big, torch.zeros_like(a), a)
+        s = small * small
+        out = torch.log1p(small + s / (1 + (1 + s).sqrt()))
+        out = torch.where(big, torch.log(2 * torch.where(big, a, torch.ones_like(a))), out)
+        return out.copysign(z)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (z,) = ctx.saved_tensors
+        return grad * torch.rsqrt(1 + z * z)  # z² = inf past 1.8e19 in float32: 0, the limit
+
+
+def _asinh(z: Tensor) -> Tensor:
+    """asinh(z) as sign(z)·log1p(|z| + z²/(1 + sqrt(1 + z²))), derivative 1/sqrt(1 + z²): the
+    float error of ``torch.asinh`` (≤ 1.2e-7 relative in float32 from 1e-30 to 1e37, tested)
+    at a seventh of its CPU time (``torch.asinh`` is not vectorised there). |z| > 1e18 uses
+    log(2|z|) (the next term, 1/(4z²), is below float64 rounding), so z² never overflows."""
+    return _Asinh.apply(z)
+
+
+#: Share of pairs recomputed exactly above which :func:`_euclidean_cdist` computes every
+#: pair directly instead (a batch of near-duplicates: the matmul form would not save time).
+_CLOSE_PAIRS_MAX = 0.25
+#: A pair is "close" when |x - y|² < this × (|x|² + |y|²) after centring: below it the
+#: matmul form |x|² + |y|² - 2⟨x, y⟩ loses more than a few bits to cancellation.
+_CLOSE_RATIO = 0.1
+
+
+def _euclidean_cdist(x: Tensor, y: Tensor) -> Tensor:
+    """Pairwise Euclidean distances (..., n, D), (..., m, D) -> (..., n, m), as accurate as
+    ``torch.cdist``'s direct mode (the difference of every pair) at the cost of one matmul.
+
+    Both sets are centred on their common mean (distances are translation invariant), the
+    squared distances come from |x|² + |y|² - 2⟨x, y⟩, and every pair where that form
+    cancels (|x - y|² < 0.1 (|x|² + |y|²)) is recomputed from its difference, so close pairs
+    (positives, near-duplicates) are exact; when more than a quarter of the pairs are close
+    the direct mode is used for all. Value and gradient are 0 at x == y (``_safe_sqrt``).
+    On CPU the direct mode is 4-5× slower (forward and backward) for the InfoNCE batches.
+    """
+    n, m = x.shape[-2], y.shape[-2]
+    if n == 0 or m == 0 or x.shape[-1] == 0:
+        return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+    mu = (x.sum(-2, keepdim=True) + y.sum(-2, keepdim=True)) / (n + m)
+    xc, yc = x - mu, y - mu
+    xx = (xc * xc).sum(-1).unsqueeze(-1)  # (..., n, 1)
+    yy = (yc * yc).sum(-1).unsqueeze(-2)  # (..., 1, m)
+    scale = xx + yy
+    sq = (scale - 2 * (xc @ yc.transpose(-1, -2))).clamp_min(0)
+    close = sq.detach() < _CLOSE_RATIO * scale.detach()
+    count = int(close.sum())
+    if count > _CLOSE_PAIRS_MAX * close.numel():
+        return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+    if count:
+        idx = close.nonzero(as_tuple=True)  # (batch..., i, j)
+        lead, i, j = idx[:-2], idx[-2], idx[-1]
+        diff = x[(*lead, i)] - y[(*lead, j)]  # not the centred copies: their rounding differs
+        sq = sq.index_put(idx, (diff * diff).sum(-1))
+    return _safe_sqrt(sq)
+
+
 @contextmanager
 def _no_autocast() -> Iterator[None]:
     """Disable CPU and CUDA autocast: hyperbolic maths never runs in half precision."""

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from geoworld_cli.errors import ConfigError
-from geoworld_cli.geometry.base import Geometry
+from geoworld_cli.geometry.base import Geometry, _euclidean_cdist
 
 
 def matched_scale(distance: str, dim: int) -> float:
@@ -118,7 +118,7 @@ class Euclidean(Geometry):
         if self.distance == "l1":
             d = torch.cdist(x, y, p=1) / x.shape[-1]
         else:
-            d = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+            d = _euclidean_cdist(x, y)
         return d if self.scale == 1.0 else d * self.scale
 
     def dist0(self, x: Tensor) -> Tensor:

@@ -36,6 +36,8 @@ from torch import Tensor
 from geoworld_cli.geometry.base import (
     _MIN_NORM,
     CurvedGeometry,
+    _asinh,
+    _euclidean_cdist,
     _no_autocast,
     _norm,
     _safe_sqrt,
@@ -139,7 +141,7 @@ class Lorentz(CurvedGeometry):
             sc = self._c(x).sqrt()
             xs = x[..., 1:]
             n = _norm(xs)
-            return torch.asinh(sc * n) / (2 * sc) * (xs / n)
+            return _asinh(sc * n) / (2 * sc) * (xs / n)
 
     def transp0(self, x: Tensor, v: Tensor) -> Tensor:
         """Parallel transport of origin coordinates v to x: u = (0, 2v) carried along the
@@ -214,11 +216,11 @@ class Lorentz(CurvedGeometry):
             ay = 1 + sc * y[..., 0]
             diff = x[..., 1:] / ax.unsqueeze(-1) - y[..., 1:] / ay.unsqueeze(-1)
             num = _safe_sqrt((diff * diff).sum(-1))
-            return 2 / sc * torch.asinh(sc * num * (ax * ay).sqrt() / 2)
+            return 2 / sc * _asinh(sc * num * (ax * ay).sqrt() / 2)
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
         """Pairwise distances (..., a, d + 1), (..., b, d + 1) -> (..., a, b): the same form,
-        the ball difference from ``torch.cdist`` in direct (not matmul) mode."""
+        the ball difference from ``base._euclidean_cdist`` (close pairs from their difference)."""
         with _no_autocast():
             x, y = _upcast_pair(x, y)
             sc = self._c(x).sqrt()
@@ -226,13 +228,13 @@ class Lorentz(CurvedGeometry):
             ay = 1 + sc * y[..., 0]
             px = x[..., 1:] / ax.unsqueeze(-1)
             py = y[..., 1:] / ay.unsqueeze(-1)
-            num = torch.cdist(px, py, compute_mode="donot_use_mm_for_euclid_dist")
+            num = _euclidean_cdist(px, py)
             den = (ax.unsqueeze(-1) * ay.unsqueeze(-2)).sqrt()
-            return 2 / sc * torch.asinh(sc * num * den / 2)
+            return 2 / sc * _asinh(sc * num * den / 2)
 
     def dist0(self, x: Tensor) -> Tensor:
         """Distance to the origin, asinh(sqrt(c)|x_s|)/sqrt(c): (..., d + 1) -> (...)."""
         with _no_autocast():
             x = _upcast(x)
             sc = self._c(x).sqrt()
-            return torch.asinh(sc * _safe_sqrt((x[..., 1:] ** 2).sum(-1))) / sc
+            return _asinh(sc * _safe_sqrt((x[..., 1:] ** 2).sum(-1))) / sc

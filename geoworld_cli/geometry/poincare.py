@@ -24,6 +24,8 @@ from torch import Tensor
 from geoworld_cli.geometry.base import (
     _MIN_NORM,
     CurvedGeometry,
+    _asinh,
+    _euclidean_cdist,
     _no_autocast,
     _norm,
     _safe_sqrt,
@@ -160,23 +162,24 @@ class PoincareBall(CurvedGeometry):
             num = _safe_sqrt((diff * diff).sum(-1))
             cx = (1 - c * (x * x).sum(-1)).clamp_min(_MIN_NORM)
             cy = (1 - c * (y * y).sum(-1)).clamp_min(_MIN_NORM)
-            return 2 / sc * torch.asinh(sc * num / (cx * cy).sqrt())
+            return 2 / sc * _asinh(sc * num / (cx * cy).sqrt())
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
         """Pairwise distances (..., n, D), (..., m, D) -> (..., n, m), never materialising n·m·D.
 
-        The Euclidean numerator comes from ``torch.cdist`` in direct (not matmul) mode, which is
-        exact for close pairs; the denominator is an outer product of conformal terms.
+        The Euclidean numerator comes from ``base._euclidean_cdist`` (one matmul, close pairs
+        recomputed from their difference: as accurate as the direct mode of ``torch.cdist``);
+        the denominator is an outer product of conformal terms.
         """
         with _no_autocast():
             x, y = _upcast_pair(x, y)
             c = self._c(x)
             sc = c.sqrt()
-            num = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+            num = _euclidean_cdist(x, y)
             cx = (1 - c * (x * x).sum(-1)).clamp_min(_MIN_NORM)
             cy = (1 - c * (y * y).sum(-1)).clamp_min(_MIN_NORM)
             den = (cx.unsqueeze(-1) * cy.unsqueeze(-2)).sqrt()
-            return 2 / sc * torch.asinh(sc * num / den)
+            return 2 / sc * _asinh(sc * num / den)
 
     def dist0(self, x: Tensor) -> Tensor:
         """Distance to the origin, (2/sqrt(c))·artanh(sqrt(c)|x|): (..., D) -> (...)."""
@@ -200,4 +203,4 @@ class PoincareBall(CurvedGeometry):
             nu, nv = _norm(u), _norm(v)
             a, b = sc * nu, sc * nv
             w = torch.sinh(a) * torch.cosh(b) * (u / nu) - torch.cosh(a) * torch.sinh(b) * (v / nv)
-            return 2 / sc * torch.asinh(_safe_sqrt((w * w).sum(-1)))
+            return 2 / sc * _asinh(_safe_sqrt((w * w).sum(-1)))

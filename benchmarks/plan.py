@@ -36,6 +36,14 @@ Prints one JSON object:
   its ``fraction_of_matmul`` (of ``matmul.best``); ``ratio`` (new over today, episodes per
   CPU-second); ``plans_equal`` (fraction of episodes with the same plan) and
   ``max_energy_diff``. ``--side-by-side-only`` prints only this and ``matmul``;
+- ``allocator`` (``--allocator-budgets``): the C allocator's settings (``run/allocator.py``,
+  which every ``geoworld`` stage applies) are a property of the process, so they are measured
+  in fresh child processes, alternating, on the same episodes: ``today_default`` (today's
+  planner, glibc's defaults: how it ran before), ``new_default`` and ``new_tuned`` (the
+  current planner without and with the settings). ``allocator_ratio`` = new_tuned /
+  new_default, ``before_after_ratio`` = new_tuned / today_default (what a user sees). The
+  ``today_vs_new`` entries above run in this process, with the settings applied to both
+  planners: their ratio is the planners' alone;
 - ``growth``: seconds per episode of the optimised planner vs T (N = 800) and vs N (T = 3);
 - ``memory``: RSS before planning and peak RSS (fresh process each) for two ``max_batch``
   values at T = 3 and 6: ``max_batch`` bounds the memory.
@@ -297,6 +305,78 @@ def side_by_side(
     }
 
 
+def plan_child(
+    planner: str,
+    preset: str,
+    geometry: str,
+    budget: str,
+    horizon: int,
+    episodes: int,
+    repeats: int,
+    tuned: bool,
+) -> None:
+    """In a fresh process: episodes per CPU-second of one planner (``today`` or ``new``), with
+    or without the allocator settings; prints one JSON line."""
+    if tuned:
+        from geoworld_cli.run.allocator import tune_allocator
+
+        if not tune_allocator():
+            raise SystemExit("the allocator settings need glibc")
+    import _reference_cem as today
+
+    fn = today.categorical_cem if planner == "today" else categorical_cem
+    model = make_model(preset, geometry)
+    s1, goal, seeds = problem(model, episodes)
+    n, k, it = (int(x) for x in budget.split("/"))
+    cfg = CategoricalCEMConfig(samples=n, elites=k, iterations=it)
+    fn(model, s1[:1], goal[:1], horizon, NUM_ACTIONS, cfg, seeds[:1])  # warm up
+    cpu = 0.0
+    for _ in range(repeats):
+        c0 = time.process_time()
+        res = fn(model, s1, goal, horizon, NUM_ACTIONS, cfg, seeds)
+        cpu += time.process_time() - c0
+    print(json.dumps({"episodes_per_cpu_s": episodes * repeats / cpu,
+                      "actions": res.actions.tolist()}))  # fmt: skip
+
+
+def allocator_compare(args, budgets: list[str], horizons: list[int]) -> dict:
+    """The ``allocator`` entry (module docstring): three child processes per case, their
+    order rotated over ``--compare-repeats`` rounds so that load drifts hit all alike."""
+    variants = {"today_default": ("today", False), "new_default": ("new", False),
+                "new_tuned": ("new", True)}  # fmt: skip
+    out: dict = {}
+    for preset in args.compare_presets:
+        for budget in budgets:
+            for h in horizons:
+                rates = {v: [] for v in variants}
+                plans = {}
+                names = list(variants)
+                for r in range(args.compare_repeats):
+                    for name in names[r % 3 :] + names[: r % 3]:
+                        planner, tuned = variants[name]
+                        cmd = [sys.executable, __file__, "--plan-child", planner, preset,
+                               budget, str(h), str(args.compare_episodes), "1",
+                               "tuned" if tuned else "default", "--geometry", args.geometry,
+                               "--threads", str(args.threads)]  # fmt: skip
+                        done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+                        line = json.loads(done.stdout.strip().splitlines()[-1])
+                        rates[name].append(line["episodes_per_cpu_s"])
+                        plans[name] = line["actions"]
+                entry = {
+                    name: {"episodes_per_cpu_s": len(v) / sum(1 / x for x in v), "runs": v}
+                    for name, v in rates.items()
+                }  # harmonic mean = total episodes over total CPU time
+                rate = {name: e["episodes_per_cpu_s"] for name, e in entry.items()}
+                entry["allocator_ratio"] = rate["new_tuned"] / rate["new_default"]
+                entry["before_after_ratio"] = rate["new_tuned"] / rate["today_default"]
+                entry["plans_equal_tuned_default"] = plans["new_tuned"] == plans["new_default"]
+                out[f"{preset} {budget} T{h}"] = entry
+                line = {"allocator": f"{preset} {budget} T{h}",
+                        **{k: v for k, v in entry.items() if "ratio" in k}}  # fmt: skip
+                print(json.dumps(line), file=sys.stderr, flush=True)
+    return {"episodes": args.compare_episodes, "rounds": args.compare_repeats, "runs": out}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="small")
@@ -314,9 +394,23 @@ def main() -> None:
     parser.add_argument(
         "--compare-budgets", nargs="+", default=["200/25/5", "800/80/10"], help="N/K/I each"
     )
+    parser.add_argument(
+        "--allocator-budgets", nargs="*", default=["200/25/5", "800/80/10"],
+        help="N/K/I budgets of the allocator entry (none: skip it)",
+    )  # fmt: skip
+    parser.add_argument("--allocator-horizons", type=int, nargs="+", default=[3, 6])
     parser.add_argument("--side-by-side-only", action="store_true")
     parser.add_argument("--memory-child", type=int, nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--plan-child", nargs=7, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.plan_child:
+        torch.set_num_threads(args.threads)
+        planner, preset, budget, h, e, r, alloc = args.plan_child
+        plan_child(planner, preset, args.geometry, budget, int(h), int(e), int(r), alloc == "tuned")
+        return
+    from geoworld_cli.run.allocator import tune_allocator
+
+    tune_allocator()  # as every geoworld stage does (run/allocator.py)
     if args.memory_child:
         torch.set_num_threads(args.threads)
         memory_child(*args.memory_child, args.preset, args.geometry)
@@ -371,6 +465,10 @@ def main() -> None:
         },
         "cem": {},
     }
+    if args.allocator_budgets:
+        report["allocator"] = allocator_compare(
+            args, args.allocator_budgets, args.allocator_horizons
+        )
     if args.side_by_side_only:
         print(json.dumps(report, indent=2, default=float))
         return

@@ -17,6 +17,7 @@ from typing import Any
 
 from geoworld_cli import __version__
 from geoworld_cli.errors import GeoWorldError, RunError, StageFailed
+from geoworld_cli.run.allocator import release_free_memory, tune_allocator
 from geoworld_cli.run.atomic import atomic_write_json
 from geoworld_cli.run.fingerprint import config_hash, path_fingerprint, to_jsonable
 from geoworld_cli.run.memory import peak_rss_mb, reset_peak
@@ -136,6 +137,8 @@ def _execute_locked(
     resolved = to_jsonable(cfg) if dataclasses.is_dataclass(cfg) else cfg
     atomic_write_json(run.path("config", f"{key}.json"), resolved)
     started = time.time()
+    tune_allocator()  # freed tensor buffers stay in the heap (run/allocator.py)
+    release_free_memory()  # ... but not across stages: the peak below is this stage's own
     stage_scope = reset_peak()
     run.update_record(
         key,

@@ -377,6 +377,22 @@ def allocator_compare(args, budgets: list[str], horizons: list[int]) -> dict:
     return {"episodes": args.compare_episodes, "rounds": args.compare_repeats, "runs": out}
 
 
+def add_flop_bounds(report: dict) -> None:
+    """``flop_bound_before_after`` per allocator entry: the before → after ratio if the current
+    planner did nothing but its matmuls, at the run's best GEMM rate (``matmul.best``):
+    (best / FLOPs per episode of the current planner) / today's rate at glibc's defaults. The
+    sequences scored (and so the FLOPs) are fixed by the equal-plans requirement; attention,
+    GELU, LayerNorm and the tree's bookkeeping are real work, so the reachable ratio is lower."""
+    best = report["matmul"]["best"]
+    for key, entry in report["allocator"]["runs"].items():
+        preset, budget, horizon = key.split()
+        side = report["today_vs_new"].get(preset, {}).get("runs", {}).get(f"{budget} {horizon}")
+        if side is None:
+            continue
+        limit = best / side["new"]["flops_per_episode"]
+        entry["flop_bound_before_after"] = limit / entry["today_default"]["episodes_per_cpu_s"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="small")
@@ -469,6 +485,7 @@ def main() -> None:
         report["allocator"] = allocator_compare(
             args, args.allocator_budgets, args.allocator_horizons
         )
+        add_flop_bounds(report)
     if args.side_by_side_only:
         print(json.dumps(report, indent=2, default=float))
         return

@@ -17,12 +17,18 @@ of ``batch`` episodes × ``steps`` steps (``steps + 1`` random observation featu
   the same run; ``ratio_to_matmul`` = achieved / matmul is the figure of merit.
 - ``peak_rss_mib``: the peak resident memory of a fresh process that ran only that preset
   (each preset runs in its own subprocess); on CUDA also ``peak_cuda_mib`` (allocator peak).
+- ``--baseline SRC`` (a checkout of an earlier release, e.g. ``git worktree add /tmp/base
+  <commit>``): each preset also runs with that checkout's ``geoworld_cli`` and glibc's default
+  allocator (how it ran), alternating with the current code (which applies
+  ``run/allocator.py``'s settings, as every stage does) over ``--rounds`` rounds;
+  ``baseline`` holds its numbers and ``speedup_vs_baseline`` the ratio of median step times.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
@@ -62,6 +68,10 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
     from geoworld_cli.training.losses import Batch, sft_loss
 
     device = torch.device(args.device)
+    if not args.baseline_child:
+        from geoworld_cli.run.allocator import tune_allocator
+
+        tune_allocator()  # as every geoworld stage does
     torch.manual_seed(0)
     cfg = preset_config(
         preset, feature_dim=args.feature_dim, num_actions=args.actions, max_steps=args.steps
@@ -128,7 +138,10 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=10, help="timed steps (median reported)")
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--baseline", default=None, help="an earlier checkout to compare with")
+    ap.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--baseline-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -138,15 +151,47 @@ def main() -> None:
     device = torch.device(args.device)
     matmul = matmul_flops(device)
     presets = []
-    for name in args.presets.split(","):
-        cmd = [sys.executable, __file__, "--child", name] + [
-            a for a in sys.argv[1:] if not a.startswith("--presets") and a != args.presets
-        ]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    passed = []  # the options a child repeats (not the presets, the baseline or its rounds)
+    skip = False
+    for a in sys.argv[1:]:
+        if skip:
+            skip = False
+            continue
+        if a in ("--presets", "--baseline", "--rounds"):
+            skip = True
+            continue
+        if not a.startswith(("--presets=", "--baseline=", "--rounds=")):
+            passed.append(a)
+
+    def child(name: str, baseline: bool) -> dict:
+        cmd = [sys.executable, __file__, "--child", name, *passed]
+        env = dict(os.environ)
+        if baseline:
+            cmd.append("--baseline-child")
+            env["PYTHONPATH"] = os.pathsep.join([args.baseline, env.get("PYTHONPATH", "")])
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
         if proc.returncode != 0:
             raise SystemExit(f"preset {name} failed:\n{proc.stderr}")
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         res["ratio_to_matmul"] = res["achieved_flops_per_s"] / matmul["flops_per_s"]
+        return res
+
+    for name in args.presets.split(","):
+        if not args.baseline:
+            presets.append(child(name, False))
+            continue
+        runs: dict = {"current": [], "baseline": []}
+        for r in range(args.rounds):
+            for which in ("current", "baseline") if r % 2 == 0 else ("baseline", "current"):
+                runs[which].append(child(name, which == "baseline"))
+        res = min(runs["current"], key=lambda x: x["ms_per_step"])
+        base = min(runs["baseline"], key=lambda x: x["ms_per_step"])
+        res["rounds_ms_per_step"] = [x["ms_per_step"] for x in runs["current"]]
+        base["rounds_ms_per_step"] = [x["ms_per_step"] for x in runs["baseline"]]
+        cur_med = statistics.median(res["rounds_ms_per_step"])
+        base_med = statistics.median(base["rounds_ms_per_step"])
+        res["baseline"] = {"source": args.baseline, **base}
+        res["speedup_vs_baseline"] = base_med / cur_med
         presets.append(res)
     name = str(device) if device.type != "cuda" else f"cuda ({torch.cuda.get_device_name()})"
     result = {

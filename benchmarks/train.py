@@ -35,6 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -106,8 +107,11 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
         _sync(device)
         times.append(time.perf_counter() - t0)
     sec = statistics.median(times)
+    import geoworld_cli
+
     out = {
         "preset": preset,
+        "code": str(Path(geoworld_cli.__file__).parent),
         "parameters": count_parameters(cfg),
         "depth": cfg.depth,
         "width": cfg.width,

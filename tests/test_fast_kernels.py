@@ -82,6 +82,10 @@ def test_cdist_batched_broadcast_and_empty():
     ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).sqrt()
     torch.testing.assert_close(_euclidean_cdist(x, y), ref, rtol=1e-12, atol=0)
     assert _euclidean_cdist(x[:, :0], y).shape == (3, 0, 6)
+    # leading dims broadcast as in torch.cdist, close pairs included
+    one = x[1:2]  # (1, 7, 5) against all three batch rows
+    ref_b = ((one[:, :, None] - y[:, None]) ** 2).sum(-1).sqrt()
+    torch.testing.assert_close(_euclidean_cdist(one, y), ref_b, rtol=1e-12, atol=0)
 
 
 def test_cdist_of_mostly_close_pairs_computes_every_pair_directly(monkeypatch):

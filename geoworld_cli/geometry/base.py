@@ -108,8 +108,16 @@ def _euclidean_cdist(x: Tensor, y: Tensor) -> Tensor:
     (positives, near-duplicates) are exact; when more than a quarter of the pairs are close
     the direct mode is used for all. Value and gradient are 0 at x == y (``_safe_sqrt``).
     On CPU the direct mode is 4-5× slower (forward and backward) for the InfoNCE batches.
+    Runs in float32 or float64 with autocast off, as the geometry's other distances.
     """
+    with _no_autocast():
+        return _cdist_mm(*_upcast_pair(x, y))
+
+
+def _cdist_mm(x: Tensor, y: Tensor) -> Tensor:
     n, m = x.shape[-2], y.shape[-2]
+    batch = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    x, y = x.expand(*batch, *x.shape[-2:]), y.expand(*batch, *y.shape[-2:])  # views
     if n == 0 or m == 0 or x.shape[-1] == 0:
         return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
     mu = (x.sum(-2, keepdim=True) + y.sum(-2, keepdim=True)) / (n + m)

@@ -9,7 +9,9 @@
 #
 # Sizes can be cut for a smoke run through the environment: PRESET (demo), VIDEOS (150 per
 # task), SFT_STEPS (400), CEM ("128 16 4"), JOBS (2 models trained at once, one torch thread
-# each); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON (for the plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
+# each), SFT_ARGS (the objective and its options, default "--objective stable"; e.g.
+# "--objective paper --projection scaled" into another OUT whose L<level>/{data,base} link to
+# this one's); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON (for the plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
 # <geometry>-s<seed>}, OUT/eval-L<level>/results.{md,json} and OUT/sr_vs_delta.png.
 set -euo pipefail
 out=${1:?usage: hierarchy_powered.sh OUT [LEVELS] [SEEDS] [GEOMETRIES]}
@@ -17,6 +19,7 @@ levels=${2:-0 1 2}
 seeds=${3:-0 1 2}
 geometries=${4:-hyperbolic euclidean}
 PRESET=${PRESET:-demo} VIDEOS=${VIDEOS:-150} SFT_STEPS=${SFT_STEPS:-400}
+read -r -a sft_args <<< "${SFT_ARGS:---objective stable}"
 read -r samples elites iterations <<< "${CEM:-128 16 4}"
 JOBS=${JOBS:-2}
 G=(${GEOWORLD:-python -m geoworld_cli})
@@ -34,7 +37,7 @@ done
 model() {  # level geometry seed
   local run="$out/L$1/$2-s$3"
   "${G[@]}" --quiet sft --run "$run" --from "$out/L$1/base" --geometry "$2" --preset tiny \
-    --max-steps "$SFT_STEPS" --batch-size 64 --seed "$3" --objective stable --no-progress
+    --max-steps "$SFT_STEPS" --batch-size 64 --seed "$3" "${sft_args[@]}" --no-progress
   "${G[@]}" --quiet plan --run "$run" --from "$out/L$1/base" --checkpoint sft -T 3 -T 4 \
     --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
 }

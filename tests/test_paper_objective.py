@@ -9,7 +9,6 @@ the code uses the asinh form) and explicit per-step loops over the predictor (pr
 
 from __future__ import annotations
 
-import hashlib
 import math
 
 import pytest
@@ -322,9 +321,15 @@ def test_each_deviation_is_one_option_resolved_from_the_preset():
         GRLConfig(objective="stable", negatives=4).validate()
 
 
-def pinned_training(objective: str) -> list[str]:
-    """5 SFT + 5 GRL AdamW steps of a tiny model on random data, per geometry -> final losses,
-    c and a hash of every parameter and buffer."""
+def pinned_training(objective: str) -> list[tuple[str, str, float, float]]:
+    """5 SFT + 5 GRL AdamW steps of a tiny model on random data, per geometry, in float64 ->
+    (geometry, phase, final loss, c) and (geometry, "params_sq", sum of every squared parameter
+    and buffer, 0).
+
+    float64, not float32: a float32 run (and a hash of its parameters) depends on the CPU's
+    kernels (last release's float32 pins failed on another CPU with last release's own code:
+    losses 3e-7 to 3e-3 apart after 10 steps), while float64 runs agree across them far below
+    the tolerance of the test."""
     from geoworld_cli.models.world_model import WorldModel
     from geoworld_cli.training.grl import GRLConfig, _grl_step_loss
     from geoworld_cli.training.losses import Batch
@@ -337,59 +342,73 @@ def pinned_training(objective: str) -> list[str]:
     )
 
     out = []
-    for geometry in ("hyperbolic", "euclidean"):
-        g = torch.Generator().manual_seed(0)
-        feats = 3.0 * torch.randn(8, 5, 16, generator=g) + 1.0
-        acts = torch.randint(0, 5, (8, 4), generator=g)
-        mask = torch.ones(8, 4, dtype=torch.bool)
-        mask[0, 3] = False
-        batch = Batch(feats, acts, mask)
-        cfg = SFTConfig(objective=objective, geometry=geometry, preset="tiny", seed=0)
-        cfg.validate()
-        torch.manual_seed(0)
-        model = WorldModel(build_model_config(cfg, 16, 5)).eval()
-        reg = cfg.anti_collapse()
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
-        for _ in range(5):
-            loss, _ = _sft_step_loss(model, batch, cfg.lam, reg, **loss_options(cfg))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            model.clamp_()
-            model.update_target()
-        out.append(f"{geometry} sft {float(loss.detach()):.10g} c={model.curvature:.10g}")
-        gcfg = GRLConfig(objective=objective, horizon=4)
-        gcfg.validate()
-        freeze_for_grl(model, objective)
-        greg = gcfg.anti_collapse(objective)
-        cost = option_for(gcfg, objective, "grl_cost")
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
-        for _ in range(5):
-            loss, _ = _grl_step_loss(model, batch, gcfg, greg, cost)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            model.clamp_()
-            model.update_target()
-        out.append(f"{geometry} grl {float(loss.detach()):.10g} c={model.curvature:.10g}")
-        h = hashlib.sha256()
-        for k, v in sorted(model.state_dict().items()):
-            h.update(k.encode())
-            h.update(v.detach().contiguous().numpy().tobytes())
-        out.append(f"{geometry} params {h.hexdigest()[:16]}")
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        for geometry in ("hyperbolic", "euclidean"):
+            g = torch.Generator().manual_seed(0)
+            feats = 3.0 * torch.randn(8, 5, 16, generator=g) + 1.0
+            acts = torch.randint(0, 5, (8, 4), generator=g)
+            mask = torch.ones(8, 4, dtype=torch.bool)
+            mask[0, 3] = False
+            batch = Batch(feats, acts, mask)
+            cfg = SFTConfig(objective=objective, geometry=geometry, preset="tiny", seed=0)
+            cfg.validate()
+            torch.manual_seed(0)
+            model = WorldModel(build_model_config(cfg, 16, 5)).double().eval()
+            reg = cfg.anti_collapse()
+            opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+            for _ in range(5):
+                loss, _ = _sft_step_loss(model, batch, cfg.lam, reg, **loss_options(cfg))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                model.clamp_()
+                model.update_target()
+            out.append((geometry, "sft", float(loss.detach()), float(model.curvature)))
+            gcfg = GRLConfig(objective=objective, horizon=4)
+            gcfg.validate()
+            freeze_for_grl(model, objective)
+            greg = gcfg.anti_collapse(objective)
+            cost = option_for(gcfg, objective, "grl_cost")
+            opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+            for _ in range(5):
+                loss, _ = _grl_step_loss(model, batch, gcfg, greg, cost)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                model.clamp_()
+                model.update_target()
+            out.append((geometry, "grl", float(loss.detach()), float(model.curvature)))
+            sq = sum(
+                float(v.detach().double().pow(2).sum())
+                for _, v in sorted(model.state_dict().items())
+                if v.is_floating_point()
+            )
+            out.append((geometry, "params_sq", sq, 0.0))
+    finally:
+        torch.set_default_dtype(default)
     return out
 
 
-#: ``pinned_training("paper")`` computed on main at 7daa890, before issue 23 changed ``paper``.
+#: The same 5 + 5 steps run by main at 7daa890 (before issue 23 changed ``paper``) under its
+#: ``paper`` objective, in float64 (that release's SFT/GRL step functions and arguments;
+#: computed on an AMD EPYC, family 26, where last release's code gives the same digits).
 PAPER_BEFORE = [
-    "hyperbolic sft 4.436401367 c=0.9510892987",
-    "hyperbolic grl 14.55000591 c=0.9510892987",
-    "hyperbolic params b9a0b7d1264588d6",
-    "euclidean sft 3.568191051 c=0",
-    "euclidean grl 11.68515968 c=0",
-    "euclidean params d96c8386e7b23f08",
+    ("hyperbolic", "sft", 3.7149141076554137, 0.9511460148402148),
+    ("hyperbolic", "grl", 19.851163535597788, 0.9511460148402148),
+    ("hyperbolic", "params_sq", 1148.3513647032064, 0.0),
+    ("euclidean", "sft", 2.8611697711956765, 0.0),
+    ("euclidean", "grl", 10.325254199434546, 0.0),
+    ("euclidean", "params_sq", 1160.5190344978298, 0.0),
 ]
 
 
-def test_stable_trains_byte_identically_to_the_paper_objective_of_before():
-    assert pinned_training("stable") == PAPER_BEFORE
+def test_stable_trains_as_the_paper_objective_of_before():
+    got = pinned_training("stable")
+    assert [g[:2] for g in got] == [p[:2] for p in PAPER_BEFORE]
+    for g, p in zip(got, PAPER_BEFORE, strict=True):
+        assert g[2] == pytest.approx(p[2], rel=1e-9), g[:2]
+        assert g[3] == pytest.approx(p[3], rel=1e-12, abs=1e-15), g[:2]
+    # the pin can fail: today's paper objective is another function
+    assert pinned_training("paper")[0][2] != pytest.approx(PAPER_BEFORE[0][2], rel=1e-6)

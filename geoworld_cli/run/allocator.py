@@ -4,10 +4,10 @@ glibc's malloc serves a request above its mmap threshold with a fresh ``mmap`` a
 on ``free``; the first write to each of its pages is then a page fault. Planning and training
 allocate and free buffers of a few hundred KB to a few MB for every op (a tree depth's
 activations, a batch's attention), just above the threshold it settles on, so a large share
-of their CPU time went to page faults (``benchmarks/plan.py``'s ``allocator`` entry and
-``benchmarks/train.py`` measure it: 9-17 % of a tiny planning or training step). PyTorch's CPU
-tuning guide recommends a caching allocator (jemalloc, tcmalloc) for the same reason; this is
-the same effect with glibc's own knobs, no new library:
+of their CPU time went to page faults (``benchmarks/plan.py``'s ``allocator`` entry: the
+settings make the planner 1.02-1.15x faster, the same plans; ``tests/test_allocator.py``
+counts the faults). PyTorch's CPU tuning guide recommends a caching allocator (jemalloc,
+tcmalloc) for the same reason; this is the same effect with glibc's own knobs, no new library:
 
 - ``M_MMAP_THRESHOLD`` = 32 MiB (glibc's maximum): buffers below it come from the heap and are
   reused after ``free``;

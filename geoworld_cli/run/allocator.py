@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import sys
 
 _M_TRIM_THRESHOLD = -1
@@ -32,38 +33,29 @@ _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 * 1024 * 1024
 TRIM_THRESHOLD = 1024 * 1024 * 1024
 
-_state: dict[str, object] = {"tuned": None, "libc": None}
 
-
+@functools.cache
 def _glibc():
     """The C library when it is glibc (it has ``mallopt`` and ``malloc_trim``), else None."""
-    if _state["libc"] is not None:
-        return _state["libc"] or None
-    lib = None
-    if sys.platform.startswith("linux"):
-        try:
-            cand = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            if hasattr(cand, "gnu_get_libc_version") and hasattr(cand, "mallopt"):
-                lib = cand
-        except OSError:
-            lib = None
-    _state["libc"] = lib or False
-    return lib
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+    return lib if hasattr(lib, "gnu_get_libc_version") and hasattr(lib, "mallopt") else None
 
 
+@functools.cache
 def tune_allocator() -> bool:
     """Set the two thresholds (module docstring) once per process; True where they are set.
     Safe to call again (the second call does nothing)."""
-    if _state["tuned"] is not None:
-        return bool(_state["tuned"])
     lib = _glibc()
-    ok = False
-    if lib is not None:
-        ok = bool(lib.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
-            lib.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
-        )
-    _state["tuned"] = ok
-    return ok
+    if lib is None:
+        return False
+    return bool(lib.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
+        lib.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+    )
 
 
 def release_free_memory() -> bool:

@@ -10,10 +10,13 @@ One point per hierarchy level: the level's world (for its δ) and its ``geoworld
 The left side of a point is a ``geoworld synth`` folder (its relative δ is read from
 world.json, or computed as ``geoworld synth`` does) or a number (the relative δ itself). Every
 default comparison of a results.json (``"default": true``: the automatic hyperbolic −
-Euclidean pairs, one per horizon and pair of rows) is one series, drawn with its paired
-bootstrap interval as an error bar; a series is named ``A − B, T=h``. Prints the points as JSON
-(``{"points": [{"series", "a", "b", "horizon", "relative_delta", "diff", "ci", "episodes",
-"results"}]}``).
+Euclidean pairs, one per horizon and pair of rows) is one series, drawn with a 95 % interval
+as an error bar; a series is named ``A − B, T=h``. ``--interval`` picks it: ``seeds`` the
+seed-level interval (training seeds as a random sample, ``evaluation/seed_level.py``; needs
+paired seeds), ``episodes`` the paired bootstrap over episodes (the models held fixed), ``auto``
+(default) the seed-level one where the comparison has it, else the bootstrap. Prints the points
+as JSON (``{"points": [{"series", "a", "b", "horizon", "relative_delta", "diff", "ci",
+"interval", "ci_episodes", "ci_seeds", "episodes", "results"}]}``).
 """
 
 from __future__ import annotations
@@ -38,8 +41,14 @@ def relative_delta(source: str) -> float:
     return float(report["relative_delta"])
 
 
-def read_points(spec: str, metric: str = "sr") -> list[dict]:
-    """The default comparisons of one ``DATA=RESULTS_JSON`` spec as plot points."""
+INTERVALS = ("auto", "seeds", "episodes")
+
+
+def read_points(spec: str, metric: str = "sr", interval: str = "auto") -> list[dict]:
+    """The default comparisons of one ``DATA=RESULTS_JSON`` spec as plot points, each with the
+    ``interval`` to draw (module docstring)."""
+    if interval not in INTERVALS:
+        raise SystemExit(f"interval must be one of {', '.join(INTERVALS)}, got {interval!r}")
     data, sep, results = spec.rpartition("=")
     if not sep or not data or not results:
         raise SystemExit(f"bad point {spec!r}: expected DATA=RESULTS_JSON")
@@ -50,6 +59,15 @@ def read_points(spec: str, metric: str = "sr") -> list[dict]:
         if not c.get("default") or metric not in c.get("metrics", {}):
             continue
         m = c["metrics"][metric]
+        ci_episodes = [float(m["ci"][0]), float(m["ci"][1])]
+        seeds = m.get("seed_level")
+        ci_seeds = [float(seeds["ci"][0]), float(seeds["ci"][1])] if seeds else None
+        if interval == "seeds" and ci_seeds is None:
+            raise SystemExit(
+                f"{results}: {c['a']} − {c['b']} at T={c['horizon']} has no seed-level "
+                "interval (it needs at least 2 paired seeds per row); use --interval episodes"
+            )
+        use_seeds = ci_seeds is not None and interval != "episodes"
         points.append(
             {
                 "series": f"{c['a']} − {c['b']}, T={c['horizon']}",
@@ -58,7 +76,10 @@ def read_points(spec: str, metric: str = "sr") -> list[dict]:
                 "horizon": int(c["horizon"]),
                 "relative_delta": delta,
                 "diff": float(m["diff"]),
-                "ci": [float(m["ci"][0]), float(m["ci"][1])],
+                "ci": ci_seeds if use_seeds else ci_episodes,
+                "interval": "seeds" if use_seeds else "episodes",
+                "ci_episodes": ci_episodes,
+                "ci_seeds": ci_seeds,
                 "episodes": c.get("episodes"),
                 "results": results,
             }
@@ -86,7 +107,12 @@ def draw(points: list[dict], out: Path, metric: str = "sr", title: str = "") -> 
         ax.errorbar(xs, ys, yerr=err, fmt="o-", capsize=3, label=name)
     ax.axhline(0.0, color="grey", linewidth=0.8)
     ax.set_xlabel("relative Gromov δ of the true states (2δ / diam)")
-    ax.set_ylabel(f"{metric.upper()} hyperbolic − Euclidean\n(points, 95 % paired bootstrap)")
+    kinds = {p["interval"] for p in points}
+    what = {
+        frozenset({"seeds"}): "95 % seed-level interval",
+        frozenset({"episodes"}): "95 % paired bootstrap",
+    }.get(frozenset(kinds), "95 %: seed-level where paired seeds, else bootstrap")
+    ax.set_ylabel(f"{metric.upper()} hyperbolic − Euclidean\n(points, {what})")
     ax.set_title(title or "SR difference against δ of the true states", fontsize=10)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -101,8 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("points", nargs="+", help="DATA=RESULTS_JSON per hierarchy level")
     ap.add_argument("--metric", default="sr", choices=["sr", "macc", "miou"])
     ap.add_argument("--title", default="")
+    ap.add_argument(
+        "--interval",
+        default="auto",
+        choices=INTERVALS,
+        help="error bars: seed-level (seeds), paired bootstrap over episodes (episodes), or the "
+        "seed-level one where available (auto)",
+    )
     args = ap.parse_args(argv)
-    points = [p for spec in args.points for p in read_points(spec, args.metric)]
+    points = [p for spec in args.points for p in read_points(spec, args.metric, args.interval)]
     draw(points, args.out, args.metric, args.title)
     json.dump({"points": points, "figure": str(args.out)}, sys.stdout, indent=2)
     sys.stdout.write("\n")

@@ -64,6 +64,25 @@ def test_points_and_figure_from_synthetic_results(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_seed_level_interval_is_drawn_where_the_comparison_has_it(tmp_path, capsys):
+    r = _results(tmp_path / "r.json", {3: (0.5, -0.5, 1.5), 4: (1.0, 0.2, 1.8)})
+    doc = json.loads(r.read_text())
+    doc["comparisons"][0]["metrics"]["sr"]["seed_level"] = {"diff": 0.5, "ci": [-2.0, 3.0]}
+    r.write_text(json.dumps(doc))
+    mod = _module()
+    auto = {p["horizon"]: p for p in mod.read_points(f"0.2={r}")}
+    assert auto[3]["ci"] == [-2.0, 3.0] and auto[3]["interval"] == "seeds"
+    assert auto[3]["ci_episodes"] == [-0.5, 1.5]
+    assert auto[4]["ci"] == [0.2, 1.8] and auto[4]["interval"] == "episodes"
+    episodes = {p["horizon"]: p for p in mod.read_points(f"0.2={r}", interval="episodes")}
+    assert episodes[3]["ci"] == [-0.5, 1.5]
+    with pytest.raises(SystemExit, match="no seed-level interval"):
+        mod.read_points(f"0.2={r}", interval="seeds")
+    out = tmp_path / "f.png"
+    assert mod.main([str(out), f"0.2={r}", "--interval", "episodes"]) == 0
+    assert json.loads(capsys.readouterr().out)["points"][0]["interval"] == "episodes"
+
+
 def test_bad_inputs_are_one_line_errors(tmp_path):
     mod = _module()
     with pytest.raises(SystemExit, match="DATA=RESULTS_JSON"):

@@ -82,6 +82,9 @@ def comparison_table(report: dict[str, Any]) -> Table:
     table.add_column("episodes", justify="right")
     for name in ("ΔSR", "ΔmAcc", "ΔmIoU"):
         table.add_column(f"{name}\n[95% CI]", justify="right")
+    seeded = any((c["metrics"].get("sr") or {}).get("seed_level") for c in report["comparisons"])
+    if seeded:  # training seeds as a random sample (evaluation/seed_level.py)
+        table.add_column("ΔSR, seeds random\n[95% CI]", justify="right")
     for c in report["comparisons"]:
         cells = [escape(c["a"]), escape(c["b"]), str(c["horizon"]), str(c["episodes"])]
         for k in ("sr", "macc", "miou"):
@@ -91,5 +94,10 @@ def comparison_table(report: dict[str, Any]) -> Table:
                 continue
             lo, hi = res["ci"]
             cells.append(f"{res['diff']:+.2f}\n[{lo:+.2f}, {hi:+.2f}]")
+        if seeded:
+            sl = (c["metrics"].get("sr") or {}).get("seed_level")
+            cells.append(
+                "–" if not sl else f"{sl['diff']:+.2f}\n[{sl['ci'][0]:+.2f}, {sl['ci'][1]:+.2f}]"
+            )
         table.add_row(*cells)
     return table

@@ -10,7 +10,10 @@ percentile interval is reported. Conventions that are not means of per-episode v
 (the seed-mean of the metric of A minus that of B). When both entries have the same seeds, the
 mean ± std (ddof 1) of the per-seed differences is reported as well (``per_seed``). Beside
 each interval of a per-episode metric, ``power`` says how small a difference the comparison
-could detect and how many episodes a ±1-point interval needs (``power.py``).
+could detect and how many episodes a ±1-point interval needs (``power.py``). With paired seeds
+(at least 2), ``seed_level`` holds the interval that treats the training seeds as a random
+sample (a t interval over the per-seed differences plus the episode part, ``seed_level.py``):
+the one a claim about the method, rather than about these trained models, rests on.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 
 from geoworld_cli.evaluation.gather import METRICS, PlanTable
 from geoworld_cli.evaluation.power import power_summary
+from geoworld_cli.evaluation.seed_level import seed_level_interval
 
 RESAMPLES = 10_000
 LEVEL = 0.95
@@ -185,5 +189,10 @@ def compare_tables(
                 "n": len(diffs),
                 "values": diffs.tolist(),
             }
+        res["seed_level"] = None
+        if res["per_seed"] and res.get("power") and len(diffs) > 1:
+            res["seed_level"] = seed_level_interval(
+                diffs, res["power"]["between"], n, res["power"]["within_pair"], level
+            )
         out["metrics"][k] = res
     return out

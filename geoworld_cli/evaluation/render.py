@@ -52,17 +52,24 @@ def render_comparisons(report: dict[str, Any]) -> list[str]:
         '"per seed" = mean ± std of the per-seed differences. Percentage points. "SR ±" = '
         "the smallest SR difference this comparison can detect (the normal half-width of its "
         'interval); "episodes for ±1" = the common episodes a ±1-point SR interval needs at '
-        "these seeds / at 10 seeds per row (a row with one seed keeps its seed noise).",
+        "these seeds / at 10 seeds per row (a row with one seed keeps its seed noise). These "
+        'intervals hold the trained models fixed. "ΔSR, seeds random" (paired seeds, at least '
+        "2) treats the training seeds as a random sample: a t interval over the per-seed "
+        "differences plus the episode part, the one a claim about the method rests on; "
+        '"seeds for ±1" = the paired seeds it would need for ±1 at these episodes if the '
+        "per-seed spread stayed as measured (– = more episodes needed).",
         "",
         "| A | B | T | episodes | seeds A/B | ΔSR [95 % CI] | ΔmAcc [95 % CI] | ΔmIoU [95 % CI] "
-        "| SR ± | episodes for ±1 SR |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| SR ± | episodes for ±1 SR | ΔSR, seeds random [95 % CI] | seeds for ±1 SR |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for c in comps:
         cells = [c["a"], c["b"], str(c["horizon"]), str(c["episodes"])]
         cells.append(f"{c['seeds_a']}/{c['seeds_b']}")
         cells += [_difference(c["metrics"].get(k)) for k in METRICS]
-        cells += _power_cells((c["metrics"].get("sr") or {}).get("power"))
+        sr = c["metrics"].get("sr") or {}
+        cells += _power_cells(sr.get("power"))
+        cells += _seed_level_cells(sr.get("seed_level"))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -73,6 +80,16 @@ def _power_cells(power: dict[str, Any] | None) -> list[str]:
         return ["–", "–"]
     need = power["episodes_for"]["1"]
     return [f"{power['half_width']:.2f}", f"{need['seeds']:,} / {need['10_seeds']:,}"]
+
+
+def _seed_level_cells(seed_level: dict[str, Any] | None) -> list[str]:
+    """The seed-level interval and the seeds a ±1 interval needs (– without paired seeds)."""
+    if not seed_level:
+        return ["–", "–"]
+    lo, hi = seed_level["ci"]
+    need = seed_level["seeds_for"].get("1")
+    text = f"{_signed(seed_level['diff'])} [{_signed(lo)}, {_signed(hi)}]"
+    return [text, "–" if need is None else f"{need:,}"]
 
 
 def render_markdown(report: dict[str, Any]) -> str:

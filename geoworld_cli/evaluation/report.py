@@ -23,7 +23,9 @@ of a seed group: ``sr``/``macc``/``miou`` (means), ``sr_std``/``macc_std``/``mio
 {"sr": [...], ...}, ``plan_keys``, ``plans``. A comparison: ``a``, ``b`` (labels),
 ``horizon``, ``default`` (true for the automatic hyperbolic − Euclidean pairs), ``episodes``
 (common), ``seeds_a``, ``seeds_b``, ``resamples``, ``level``, ``bootstrap_seed``, ``metrics``
-{"sr": {"diff", "ci": [lo, hi], "per_seed": {"mean", "std", "n", "values"} | null}, ...}.
+{"sr": {"diff", "ci": [lo, hi], "per_seed": {"mean", "std", "n", "values"} | null, "power"
+(per-episode metrics), "seed_level": {"diff", "ci", "half_width", "df", "seeds", "seed_var",
+"seed_var_observed", "floored", "seeds_for"} | null (paired seeds, at least 2)}, ...}.
 """
 
 from __future__ import annotations

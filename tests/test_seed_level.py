@@ -66,10 +66,10 @@ def test_interval_matches_a_hand_computation():
     d = np.array([1.0, -0.5, 2.5])
     between, n, pair = 900.0, 400, 1200.0
     res = seed_level_interval(d, between, n, within_pair=pair)
-    var_s = np.var(d, ddof=1)  # 2.25 > pair / n = 3.0? no: floored below
+    var_s = np.var(d, ddof=1)  # 2.25, below the floor pair / n = 3.0
     assert pair / n > var_s and res["floored"]
     seed_part, ep_part = (pair / n) / 3, between / n
-    df = (seed_part + ep_part) ** 2 / (seed_part**2 / ((n - 1) * 2) + ep_part**2 / (n - 1))
+    df = (seed_part + ep_part) ** 2 / (seed_part**2 / 2 + ep_part**2 / (n - 1))
     half = t_quantile(0.975, df) * math.sqrt(seed_part + ep_part)
     assert res["df"] == pytest.approx(df) and res["half_width"] == pytest.approx(half)
     assert res["ci"] == pytest.approx([d.mean() - half, d.mean() + half])

@@ -16,9 +16,9 @@ more seeds cannot remove and the per-episode spread of the per-seed differences)
 with few seeds Var_s(D_s) can by chance fall below what the episodes alone show, and the
 interval must not then be narrower than the one with the models held fixed. The interval is
 mean ± t_{q, ν} · sqrt(that), ν by Welch–Satterthwaite from the parts' degrees of freedom
-(S − 1 for Var_s(D_s), (n − 1)(S − 1) for the floor, n − 1 for the episode part): with few
-seeds ν ≈ S − 1 and the t quantile is large (4.30 at 3 seeds, 2.57 at 6), the honest price
-of few training runs.
+(S − 1 for the seed part, floored or not: a few seeds cannot show that σ²_seed is 0; n − 1 for
+the episode part): with few seeds ν ≈ S − 1 and the t quantile is large (4.30 at 3 seeds, 2.57
+at 6), the honest price of few training runs.
 
 ``seeds_for`` is the fewest paired seeds whose interval would be at most ±h at the same
 episodes, if the per-seed differences kept the spread measured here (an estimate: with 3 seeds
@@ -54,14 +54,6 @@ def _half_width(
     return q * math.sqrt(seed_part + ep_part), df
 
 
-def _seed_variance(
-    observed: float, within_pair: float | None, seeds: int, episodes: int
-) -> tuple[float, float]:
-    """Var_s(D_s) floored at σ²_pair / n, with its degrees of freedom (module docstring)."""
-    floor = within_pair / episodes if within_pair is not None else 0.0
-    if observed >= floor:
-        return observed, float(seeds - 1)
-    return floor, float(max(episodes - 1, 1) * (seeds - 1))
 
 
 def seeds_for(
@@ -118,8 +110,9 @@ def seed_level_interval(
     if episodes < 1 or not between >= 0:
         raise ValueError(f"need episodes >= 1 and between >= 0, got {episodes}, {between}")
     observed = float(d.var(ddof=1))
-    seed_var, seed_df = _seed_variance(observed, within_pair, s, episodes)
-    half, df = _half_width(seed_var, seed_df, s, between, episodes, level)
+    floor = within_pair / episodes if within_pair is not None else 0.0
+    seed_var = max(observed, floor)
+    half, df = _half_width(seed_var, s - 1, s, between, episodes, level)
     mean = float(d.mean())
     return {
         "diff": mean,

@@ -54,8 +54,6 @@ def _half_width(
     return q * math.sqrt(seed_part + ep_part), df
 
 
-
-
 def seeds_for(
     half_width: float,
     seed_var: float,

@@ -90,9 +90,11 @@ def evaluate(
     GeoWorld SFT, GeoWorld SFT+GRL, Oracle, ...), columns the settings that differ between the
     runs and SR / mAcc / mIoU per horizon. Runs that differ only by seed are one row (mean ±
     std over seeds, n seeds). Paired bootstrap intervals compare rows (--compare, and
-    hyperbolic − Euclidean by default). The files also hold a per-task breakdown and the
-    model-vs-search error split. A --from run is the source of every --run (where their
-    sft/grl stages may live); without it each run's recorded source is used.
+    hyperbolic − Euclidean by default), with the trained models held fixed; where both rows
+    have the same 2+ seeds, the seed-level interval (training seeds as a random sample, the
+    one a claim about a method rests on) is printed beside it. The files also hold a per-task
+    breakdown and the model-vs-search error split. A --from run is the source of every --run
+    (where their sft/grl stages may live); without it each run's recorded source is used.
     """
     from geoworld_cli.cli.progress import progress_display
     from geoworld_cli.evaluation.evaluate import run_evaluate

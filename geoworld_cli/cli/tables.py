@@ -71,18 +71,20 @@ def comparison_table(report: dict[str, Any]) -> Table:
     from rich.markup import escape
 
     b = report.get("bootstrap", {})
-    table = summary_table(
-        "paired comparisons A − B (percentage points)",
-        f"paired bootstrap over common episodes: {b.get('resamples', 0):,} resamples, seed "
-        f"{b.get('seed')}, {100 * b.get('level', 0.95):.0f}% percentile interval",
+    seeded = any((c["metrics"].get("sr") or {}).get("seed_level") for c in report["comparisons"])
+    caption = (
+        f"paired bootstrap over common episodes (models fixed): {b.get('resamples', 0):,} "
+        f"resamples, seed {b.get('seed')}, {100 * b.get('level', 0.95):.0f}% percentile interval"
     )
+    if seeded:
+        caption += "; seeds random: t interval over the per-seed differences + episode part"
+    table = summary_table("paired comparisons A − B (percentage points)", caption)
     for name in ("A", "B"):
         table.add_column(name)
     table.add_column("T", justify="right")
     table.add_column("episodes", justify="right")
     for name in ("ΔSR", "ΔmAcc", "ΔmIoU"):
         table.add_column(f"{name}\n[95% CI]", justify="right")
-    seeded = any((c["metrics"].get("sr") or {}).get("seed_level") for c in report["comparisons"])
     if seeded:  # training seeds as a random sample (evaluation/seed_level.py)
         table.add_column("ΔSR, seeds random\n[95% CI]", justify="right")
     for c in report["comparisons"]:

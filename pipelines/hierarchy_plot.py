@@ -95,7 +95,8 @@ def draw(points: list[dict], out: Path, metric: str = "sr", title: str = "") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    series_count = len({p["series"] for p in points})
+    fig, ax = plt.subplots(figsize=(5.2, 3.6 + 0.18 * series_count))
     series = list(dict.fromkeys(p["series"] for p in points))
     width = max((p["relative_delta"] for p in points), default=1.0) or 1.0
     for k, name in enumerate(series):
@@ -114,7 +115,7 @@ def draw(points: list[dict], out: Path, metric: str = "sr", title: str = "") -> 
     }.get(frozenset(kinds), "95 %: seed-level where paired seeds, else bootstrap")
     ax.set_ylabel(f"{metric.upper()} hyperbolic − Euclidean\n(points, {what})")
     ax.set_title(title or "SR difference against δ of the true states", fontsize=10)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))  # below: no overlap
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)

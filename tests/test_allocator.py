@@ -56,12 +56,23 @@ def _probe(mode: str) -> dict:
 
 
 def test_tuned_allocator_reuses_freed_buffers_instead_of_faulting_them_in_again():
-    default, tuned = _probe("default"), _probe("tuned")
-    assert tuned["tuned"] is True and default["tuned"] is False
     # glibc's default trims the freed 24 MiB off the heap after every pass, so the next pass
-    # faults its pages in again (6 x 1,024 pages); the tuned heap keeps and reuses them
-    assert default["faults_per_op"] > 3000
-    assert tuned["faults_per_op"] < 50
+    # faults its pages in again (6 x 1,024 pages). Whether it trims depends on the process's
+    # address layout: in about 1 fresh process of 8 a small block lands above the freed ones,
+    # pins the heap top and nothing is trimmed (~200-300 faults). So the default is probed in
+    # up to 5 processes and must show the trimming in one of them.
+    defaults = []
+    for _ in range(5):
+        defaults.append(_probe("default"))
+        if defaults[-1]["faults_per_op"] > 3000:
+            break
+    assert all(d["tuned"] is False for d in defaults)
+    assert max(d["faults_per_op"] for d in defaults) > 3000, defaults
+    # the tuned heap keeps and reuses them in every layout (measured: 0 or ~61 faults, the
+    # latter small blocks outside the activations)
+    for tuned in (_probe("tuned") for _ in range(3)):
+        assert tuned["tuned"] is True
+        assert tuned["faults_per_op"] < 200, tuned
 
 
 def test_release_returns_the_kept_memory_to_the_kernel():

@@ -11,7 +11,8 @@
 # task), SFT_STEPS (400), CEM ("128 16 4"), JOBS (2 models trained at once, one torch thread
 # each), SFT_ARGS (the objective and its options, default "--objective stable"; e.g.
 # "--objective paper --projection scaled" into another OUT whose L<level>/{data,base} link to
-# this one's); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON (for the plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
+# this one's); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON (for the
+# plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
 # <geometry>-s<seed>}, OUT/eval-L<level>/results.{md,json} and OUT/sr_vs_delta.png.
 set -euo pipefail
 out=${1:?usage: hierarchy_powered.sh OUT [LEVELS] [SEEDS] [GEOMETRIES]}

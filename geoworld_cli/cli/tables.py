@@ -89,17 +89,16 @@ def comparison_table(report: dict[str, Any]) -> Table:
         table.add_column("ΔSR, seeds random\n[95% CI]", justify="right")
     for c in report["comparisons"]:
         cells = [escape(c["a"]), escape(c["b"]), str(c["horizon"]), str(c["episodes"])]
-        for k in ("sr", "macc", "miou"):
-            res = c["metrics"].get(k)
-            if res is None:
-                cells.append("–")
-                continue
-            lo, hi = res["ci"]
-            cells.append(f"{res['diff']:+.2f}\n[{lo:+.2f}, {hi:+.2f}]")
+        cells += [_interval_cell(c["metrics"].get(k)) for k in ("sr", "macc", "miou")]
         if seeded:
-            sl = (c["metrics"].get("sr") or {}).get("seed_level")
-            cells.append(
-                "–" if not sl else f"{sl['diff']:+.2f}\n[{sl['ci'][0]:+.2f}, {sl['ci'][1]:+.2f}]"
-            )
+            cells.append(_interval_cell((c["metrics"].get("sr") or {}).get("seed_level")))
         table.add_row(*cells)
     return table
+
+
+def _interval_cell(res: dict[str, Any] | None) -> str:
+    """``{"diff", "ci": [lo, hi]}`` as two lines, or – when there is none."""
+    if not res:
+        return "–"
+    lo, hi = res["ci"]
+    return f"{res['diff']:+.2f}\n[{lo:+.2f}, {hi:+.2f}]"

@@ -86,10 +86,8 @@ def _seed_level_cells(seed_level: dict[str, Any] | None) -> list[str]:
     """The seed-level interval and the seeds a ±1 interval needs (– without paired seeds)."""
     if not seed_level:
         return ["–", "–"]
-    lo, hi = seed_level["ci"]
     need = seed_level["seeds_for"].get("1")
-    text = f"{_signed(seed_level['diff'])} [{_signed(lo)}, {_signed(hi)}]"
-    return [text, "–" if need is None else f"{need:,}"]
+    return [_difference(seed_level), "–" if need is None else f"{need:,}"]
 
 
 def render_markdown(report: dict[str, Any]) -> str:

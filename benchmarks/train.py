@@ -4,10 +4,22 @@ Prints one JSON object on stdout (no assertions on time). Run:
 
     .venv/bin/python benchmarks/train.py [--presets tiny,small,base] [--batch 8] [--steps 8]
         [--feature-dim 1024] [--actions 105] [--iters 10] [--device cpu] [--threads N]
+        [--objectives anticollapse,stable,paper]
 
-One training step = ``sft_loss`` (online + EMA projection, teacher forcing, 2-step rollout,
-InfoNCE terms) + backward + AdamW (``fused=True``) + ``clamp_`` + ``update_target`` on a batch
-of ``batch`` episodes × ``steps`` steps (``steps + 1`` random observation features each).
+One training step = ``sft_loss`` of the objective + backward + AdamW (``fused=True``) +
+``clamp_`` + ``update_target`` on a batch of ``batch`` episodes × ``steps`` steps
+(``steps + 1`` random observation features each). The objective sets the model and the loss
+as ``geoworld sft --objective`` does (``training/objectives.py``):
+
+- ``anticollapse`` (the default here, what this benchmark always measured): the preset's
+  trainable projection to ``state_dim``, EMA targets, teacher forcing + the averaged 2-step
+  rollout, predictive and instance InfoNCE;
+- ``stable``: the fixed normalised exp₀ projection (latent dim = feature dim), stop-gradient
+  targets, the averaged rollout, no InfoNCE (before issue 23 this was the ``paper`` preset; a
+  ``--baseline`` checkout without ``stable`` runs its ``paper``, tested equal in float64 by
+  tests/test_paper_objective.py);
+- ``paper`` (``geoworld sft``'s default): exp₀ of the raw feature, targets with gradient to c,
+  the 2-step term from every t (Eq. 8), no InfoNCE.
 
 - ``samples_per_s``: episodes per second (``transitions_per_s`` = episodes × steps).
 - ``flops_per_step``: forward + backward FLOPs of one step counted by
@@ -15,6 +27,7 @@ of ``batch`` episodes × ``steps`` steps (``steps + 1`` random observation featu
   the optimiser are not counted), so ``achieved_flops_per_s`` is a lower bound on work done.
 - ``matmul``: the float32 FLOP/s of a square matmul (n = 2048 on CPU, 8192 on CUDA) measured in
   the same run; ``ratio_to_matmul`` = achieved / matmul is the figure of merit.
+- ``objective``: the objective the step ran (one result per preset and objective).
 - ``peak_rss_mib``: the peak resident memory of a fresh process that ran only that preset
   (each preset runs in its own subprocess); on CUDA also ``peak_cuda_mib`` (allocator peak).
 - ``--baseline SRC`` (a checkout of an earlier release, e.g. ``git worktree add /tmp/base
@@ -62,7 +75,32 @@ def matmul_flops(device: torch.device, repeats: int = 5) -> dict:
     return {"n": n, "dtype": "float32", "seconds": best, "flops_per_s": 2 * n**3 / best}
 
 
-def bench_preset(args: argparse.Namespace, preset: str) -> dict:
+def objective_setup(objective: str, feature_dim: int) -> tuple[dict, object, dict]:
+    """-> (ModelConfig overrides, AntiCollapse, sft_loss options) of ``objective`` in the
+    checkout being measured (an older one names today's ``stable`` ``paper``)."""
+    from geoworld_cli.training import objectives
+    from geoworld_cli.training.losses import AntiCollapse
+
+    name = objective
+    if "stable" not in objectives.OBJECTIVES:  # a checkout from before issue 23
+        if name == "paper":
+            raise SystemExit(
+                "objective 'paper' (Eq. 8's rollout term) is not in this checkout: its "
+                "'paper' preset is today's 'stable'"
+            )
+        name = "paper" if name == "stable" else name
+    if name not in objectives.OBJECTIVES:
+        raise SystemExit(
+            f"objective {objective!r} is not in this checkout (it has "
+            f"{', '.join(objectives.OBJECTIVES)})"
+        )
+    overrides = objectives.model_overrides(name, feature_dim)
+    preset_options = getattr(objectives, "PRESET_OPTIONS", {}).get(name, {})
+    options = {k: v for k, v in preset_options.items() if k in ("rollout_term", "target_grad")}
+    return overrides, AntiCollapse(**objectives.PRESET_WEIGHTS[name]), options
+
+
+def bench_preset(args: argparse.Namespace, preset: str, objective: str) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
 
     from geoworld_cli.models import WorldModel, count_parameters, preset_config
@@ -74,8 +112,13 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
 
         tune_allocator()  # as every geoworld stage does
     torch.manual_seed(0)
+    overrides, reg, options = objective_setup(objective, args.feature_dim)
     cfg = preset_config(
-        preset, feature_dim=args.feature_dim, num_actions=args.actions, max_steps=args.steps
+        preset,
+        feature_dim=args.feature_dim,
+        num_actions=args.actions,
+        max_steps=args.steps,
+        **overrides,
     )
     model = WorldModel(cfg).to(device)
     opt = torch.optim.AdamW(model.param_groups(0.04), lr=1e-4, fused=True)
@@ -85,7 +128,7 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
     batch = Batch(feats.to(device), acts.to(device))
 
     def step() -> None:
-        loss, _ = sft_loss(model, batch, 0.5)
+        loss, _ = sft_loss(model, batch, 0.5, reg, **options)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -93,7 +136,7 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
         model.update_target()
 
     with FlopCounterMode(display=False) as counter:
-        loss, _ = sft_loss(model, batch, 0.5)
+        loss, _ = sft_loss(model, batch, 0.5, reg, **options)
         loss.backward()
     flops = counter.get_total_flops()
     opt.zero_grad(set_to_none=True)
@@ -111,6 +154,7 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
 
     out = {
         "preset": preset,
+        "objective": objective,
         "code": str(Path(geoworld_cli.__file__).parent),
         "parameters": count_parameters(cfg),
         "depth": cfg.depth,
@@ -134,6 +178,12 @@ def bench_preset(args: argparse.Namespace, preset: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", default="tiny,small,base", help="comma-separated presets")
+    ap.add_argument(
+        "--objectives",
+        default="anticollapse",
+        help="comma-separated objectives (anticollapse, stable, paper): the model and loss of "
+        "geoworld sft --objective",
+    )
     ap.add_argument("--batch", type=int, default=8, help="episodes per batch")
     ap.add_argument("--steps", type=int, default=8, help="steps per episode (L)")
     ap.add_argument("--feature-dim", type=int, default=1024, help="encoder feature dim D")
@@ -145,12 +195,13 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, help="an earlier checkout to compare with")
     ap.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-objective", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--baseline-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:  # one preset in a fresh process, so its peak RSS is its own
-        print(json.dumps(bench_preset(args, args.child)))
+        print(json.dumps(bench_preset(args, args.child, args.child_objective)))
         return
     device = torch.device(args.device)
     matmul = matmul_flops(device)
@@ -161,14 +212,14 @@ def main() -> None:
         if skip:
             skip = False
             continue
-        if a in ("--presets", "--baseline", "--rounds"):
+        if a in ("--presets", "--baseline", "--rounds", "--objectives"):
             skip = True
             continue
-        if not a.startswith(("--presets=", "--baseline=", "--rounds=")):
+        if not a.startswith(("--presets=", "--baseline=", "--rounds=", "--objectives=")):
             passed.append(a)
 
-    def child(name: str, baseline: bool) -> dict:
-        cmd = [sys.executable, __file__, "--child", name, *passed]
+    def child(name: str, objective: str, baseline: bool) -> dict:
+        cmd = [sys.executable, __file__, "--child", name, "--child-objective", objective, *passed]
         env = dict(os.environ)
         if baseline:
             cmd.append("--baseline-child")
@@ -180,14 +231,16 @@ def main() -> None:
         res["ratio_to_matmul"] = res["achieved_flops_per_s"] / matmul["flops_per_s"]
         return res
 
-    for name in args.presets.split(","):
+    for name, objective in [
+        (p, o) for p in args.presets.split(",") for o in args.objectives.split(",")
+    ]:
         if not args.baseline:
-            presets.append(child(name, False))
+            presets.append(child(name, objective, False))
             continue
         runs: dict = {"current": [], "baseline": []}
         for r in range(args.rounds):
             for which in ("current", "baseline") if r % 2 == 0 else ("baseline", "current"):
-                runs[which].append(child(name, which == "baseline"))
+                runs[which].append(child(name, objective, which == "baseline"))
         res = min(runs["current"], key=lambda x: x["ms_per_step"])
         base = min(runs["baseline"], key=lambda x: x["ms_per_step"])
         res["rounds_ms_per_step"] = [x["ms_per_step"] for x in runs["current"]]

@@ -19,6 +19,7 @@ from geoworld_cli.training.losses import (
     Batch,
     grl_batch_loss,
     grl_loss,
+    paper_rollout_loss,
     rollout_loss,
     sft_loss,
     teacher_forcing_loss,
@@ -172,6 +173,36 @@ def test_rollout_first_prediction_is_not_detached():
         0
     ]
     assert num((g_live - g_det).abs().max()) > 1e-6
+
+
+@pytest.mark.parametrize("geometry", ["hyperbolic", "euclidean", "lorentz"])
+def test_rollout_terms_off_the_prefix_equal_their_full_passes(geometry):
+    """The rollout terms through branch steps off the teacher-forced pass (what sft_terms
+    runs) equal the terms by full predictor passes: values and every gradient (float64)."""
+    model = make_model(geometry)
+    batch = make_batch(b=4, n=5, mask=True)
+    s = model.encode(batch.features)[:, :-1]
+    tg = model.encode_target(batch.features)[:, 1:]
+    a, m = batch.actions, batch.mask
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    def averaged(preds, prefix):
+        return rollout_loss(model, s, a, tg, m, first=preds[:, 0], prefix=prefix)
+
+    def paper(preds, prefix):
+        return paper_rollout_loss(model, s, a, tg, preds, m, prefix=prefix)
+
+    for term in (averaged, paper):
+        preds, prefix = model.step_all(s, a, keep_prefix=True)
+        fast = term(preds, prefix)
+        g_fast = torch.autograd.grad(fast, params, retain_graph=True, allow_unused=True)
+        slow = term(preds, None)  # full passes
+        g_slow = torch.autograd.grad(slow, params, retain_graph=True, allow_unused=True)
+        assert math.isclose(num(fast), num(slow), rel_tol=1e-10)
+        for x, y in zip(g_fast, g_slow, strict=True):
+            assert (x is None) == (y is None)
+            if x is not None:
+                assert num((x - y).abs().max()) <= 1e-10 * max(1.0, num(y.abs().max()))
 
 
 def test_sft_loss_combines_terms_and_reaches_log_c():

@@ -196,6 +196,80 @@ def test_cached_steps_equal_teacher_forced_forward():
     assert (torch.stack(steps, 1) - full).abs().max() < 1e-10
 
 
+def test_prefix_keys_and_values_are_the_cached_steps():
+    model = make_model()
+    s = model.encode(features(3, 6))[:, :6]
+    a = actions_for(model, 3, 6)
+    tangent = model.geometry.logmap0(s)
+    w, prefix = model.predictor(tangent, a, keep_prefix=True)
+    cache = model.predictor.new_cache()
+    for k in range(6):
+        model.predictor.step(tangent[:, k], a[:, k], cache)
+    assert prefix.steps == 6 and torch.equal(w, model.predictor(tangent, a))
+    for mine, theirs in zip(prefix.keys + prefix.values, cache.keys + cache.values, strict=True):
+        assert mine.shape == theirs.shape == (3, 2, 12, 8)
+        assert (mine - theirs).abs().max() < 1e-12
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"action_dim": A},
+        {"positional": "sinusoidal"},
+        {"head": "expmap0"},
+        {"geometry": "euclidean"},
+        {"geometry": "lorentz"},
+        {"depth": 1},
+        {"depth": 3},
+    ],
+    ids=[
+        "ball",
+        "continuous",
+        "sinusoidal",
+        "expmap0-head",
+        "euclidean",
+        "lorentz",
+        "1-block",
+        "3-blocks",
+    ],
+)
+def test_branch_steps_equal_a_pass_over_each_branched_sequence(kw):
+    """Row j of branch_steps = the last row of step_all over [s_1..s_{j+1}, x_j] with actions
+    [a_1..a_{j+1}, b_j]: computed here by one full pass per j (float64)."""
+    model = make_model(**kw)
+    b, t = 3, 6
+    s = model.encode(features(b, t))
+    a = actions_for(model, b, t)
+    x = model.encode(features(b, t - 1, seed=5))  # the branched states, one per j
+    acts = actions_for(model, b, t - 1, seed=6)
+    preds, prefix = model.step_all(s, a, keep_prefix=True)
+    assert torch.equal(preds, model.step_all(s, a))
+    out = model.branch_steps(x, acts, prefix)
+    assert out.shape == x.shape
+    for j in range(t - 1):
+        seq = torch.cat([s[:, : j + 1], x[:, j : j + 1]], 1)
+        seq_a = torch.cat([a[:, : j + 1], acts[:, j : j + 1]], 1)
+        ref = model.step_all(seq, seq_a)[:, -1]
+        assert (out[:, j] - ref).abs().max() < 1e-12, j
+    # A branch sees only steps 0..j of the prefix: changing later steps leaves it alone.
+    s2 = s.clone()
+    s2[:, 3:] = model.encode(features(b, t, seed=8))[:, 3:]
+    _, prefix2 = model.step_all(s2, a, keep_prefix=True)
+    out2 = model.branch_steps(x, acts, prefix2)
+    assert (out2[:, :3] - out[:, :3]).abs().max() < 1e-12
+    assert (out2[:, 3:] - out[:, 3:]).abs().max() > 1e-6
+
+
+def test_branch_steps_need_a_long_enough_prefix():
+    model = make_model()
+    s = model.encode(features(2, 3))
+    a = actions_for(model, 2, 3)
+    _, prefix = model.step_all(s[:, :2], a[:, :2], keep_prefix=True)
+    with pytest.raises(ValueError, match="prefix of >= 3 steps"):
+        model.branch_steps(s, a, prefix)
+
+
 def test_geodesic_head_is_parallel_transported_expmap():
     model = make_model()
     g = model.geometry

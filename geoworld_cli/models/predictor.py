@@ -15,7 +15,15 @@ a flat chart whose scale is bounded by the tangent clip, which is what a Linear 
 
 Two ways to run it, equal to float64 rounding (tested):
 
-* :meth:`ACPredictor.forward` — the full sequence at once (training, teacher forcing).
+* :meth:`ACPredictor.forward` — the full sequence at once (training, teacher forcing). The
+  last block computes its output for the state tokens only (the action tokens' last outputs
+  are never read; their keys and values are still computed). With ``keep_prefix`` it also
+  returns every block's keys and values (:class:`PrefixKV`).
+* :meth:`ACPredictor.branch` — the training rollouts' second steps: step j + 1 with a new
+  (predicted) state token, attending to the teacher-forced pass's keys and values of steps
+  0..j. Under the block-causal mask those are exactly what a pass over the sequence
+  [s_1..s_j, ŝ_{j+1}] would compute for its first j steps, so one branch step replaces that
+  whole pass (tested against it in float64).
 * :meth:`ACPredictor.step` — one step with a :class:`KVCache`: only the two new tokens are
   computed, attending to the cached keys/values of all earlier steps (planning rollouts).
 
@@ -56,6 +64,26 @@ def sinusoidal_positions(positions: Tensor, width: int) -> Tensor:
     return table
 
 
+def branch_mask(branches: int, steps: int, device=None) -> Tensor:
+    """(2·branches, 2·steps + 2·branches) bool mask of :meth:`ACPredictor.branch`: the two
+    tokens of branch j (its step j + 1) see the prefix tokens of steps 0..j and each other."""
+    row = torch.arange(2 * branches, device=device) // 2  # branch j of each new token
+    prefix = torch.arange(2 * steps, device=device) // 2  # step of each prefix token
+    new = torch.arange(2 * branches, device=device) // 2
+    return torch.cat([prefix[None, :] <= row[:, None], new[None, :] == row[:, None]], dim=1)
+
+
+@dataclass
+class PrefixKV:
+    """Every block's keys and values of a teacher-forced pass over t steps: per block
+    (B, heads, 2t, head_dim), in token order [a_1, s_1, a_2, ...] (:meth:`ACPredictor.forward`
+    with ``keep_prefix``; read by :meth:`ACPredictor.branch`)."""
+
+    steps: int
+    keys: list[Tensor]
+    values: list[Tensor]
+
+
 @dataclass
 class KVCache:
     """Keys and values of the steps seen so far, one (k, v) pair per block.
@@ -85,16 +113,22 @@ class Attention(nn.Module):
         x: Tensor,
         mask: Tensor | None = None,
         past: tuple[Tensor, Tensor] | None = None,
+        rows: slice | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """x (B, n, W) -> (out (B, n, W), k, v) with k, v (B, H, n_past + n, W/H)."""
+        """x (B, n, W) -> (out (B, n', W), k, v) with k, v (B, H, n_past + n, W/H): n' = n,
+        or only the tokens ``rows`` selects (their queries; keys and values of all n).
+        ``mask`` (n, n_past + n) bool, True where a query may attend a key (rows: all n)."""
         b, n, w = x.shape
         q, k, v = self.qkv(x).view(b, n, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        if rows is not None:
+            q = q[:, :, rows]
+            mask = None if mask is None else mask[rows]
         if past is not None:
             k = torch.cat([past[0], k], dim=2)
             v = torch.cat([past[1], v], dim=2)
         p = self.dropout if self.training else 0.0
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
-        return self.proj(out.transpose(1, 2).reshape(b, n, w)), k, v
+        return self.proj(out.transpose(1, 2).reshape(b, q.shape[2], w)), k, v
 
 
 class Block(nn.Module):
@@ -110,9 +144,13 @@ class Block(nn.Module):
         self.fc2 = nn.Linear(hidden, width)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, mask=None, past=None) -> tuple[Tensor, Tensor, Tensor]:
-        a, k, v = self.attn(self.norm1(x), mask=mask, past=past)
-        x = x + self.drop(a)
+    def forward(
+        self, x: Tensor, mask=None, past=None, rows: slice | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """x (B, n, W) -> (x' (B, n', W), k, v): n' = n, or the tokens ``rows`` selects (the
+        others' keys and values are still in k, v; :meth:`Attention.forward`)."""
+        a, k, v = self.attn(self.norm1(x), mask=mask, past=past, rows=rows)
+        x = (x if rows is None else x[:, rows]) + self.drop(a)
         x = x + self.drop(self.fc2(F.gelu(self.fc1(self.norm2(x)))))
         return x, k, v
 
@@ -217,15 +255,42 @@ class ACPredictor(nn.Module):
         return self.head(self.norm(x)) * self.out_scale
 
     # --------------------------------------------------------------- running
-    def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+    def forward(
+        self, states: Tensor, actions: Tensor, keep_prefix: bool = False
+    ) -> Tensor | tuple[Tensor, PrefixKV]:
         """Teacher forcing. states (B, t, S) tangent coordinates of s_1..s_t, actions (B, t[, A])
-        -> (B, t, S): head vector w_k for s_{k+1}, computed from steps 1..k only."""
+        -> (B, t, S): head vector w_k for s_{k+1}, computed from steps 1..k only; with
+        ``keep_prefix`` also every block's keys and values (:class:`PrefixKV`, for
+        :meth:`branch`). The last block computes the state tokens' outputs only."""
         x = self._tokens(states, actions, start=0)
         n = x.shape[1]
         mask = self.mask[:n, :n] if n <= self.mask.shape[0] else block_causal_mask(n // 2)
-        for block in self.blocks:
-            x, _, _ = block(x, mask=mask.to(x.device))
-        return self._out(x[:, 1::2])
+        mask = mask.to(x.device)
+        keys, values = [], []
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x, k, v = block(x, mask=mask, rows=slice(1, None, 2) if i == last else None)
+            keys.append(k)
+            values.append(v)
+        w = self._out(x if self.blocks else x[:, 1::2])
+        return (w, PrefixKV(n // 2, keys, values)) if keep_prefix else w
+
+    def branch(self, states: Tensor, actions: Tensor, prefix: PrefixKV) -> Tensor:
+        """Branches off a teacher-forced pass: states (B, k, S) tangent coordinates, actions
+        (B, k[, A]), prefix of that pass over t >= k steps (``forward(..., keep_prefix=True)``)
+        -> (B, k, S): row j is the head vector of step j + 1 (0-based) with state token
+        ``states[:, j]`` and action ``actions[:, j]``, after the pass's steps 0..j — the output
+        a full pass over [s_1..s_{j+1}, states[:, j]] would give at its last step."""
+        k = states.shape[1]
+        if k > prefix.steps:
+            raise ValueError(f"{k} branches need a prefix of >= {k} steps, got {prefix.steps}")
+        x = self._tokens(states, actions, start=1)
+        mask = branch_mask(k, prefix.steps, device=x.device)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            past = (prefix.keys[i], prefix.values[i])
+            x, _, _ = block(x, mask=mask, past=past, rows=slice(1, None, 2) if i == last else None)
+        return self._out(x if self.blocks else x[:, 1::2])
 
     def new_cache(self) -> KVCache:
         """An empty cache for :meth:`step`."""

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from geoworld_cli.geometry.registry import geometry_for
 from geoworld_cli.models.config import ModelConfig
-from geoworld_cli.models.predictor import ACPredictor, KVCache
+from geoworld_cli.models.predictor import ACPredictor, KVCache, PrefixKV
 from geoworld_cli.models.projection import HJEPAProjection
 
 
@@ -83,10 +83,25 @@ class WorldModel(nn.Module):
             return g.expmap0(w)
         return g.step(states, w)
 
-    def step_all(self, states: Tensor, actions: Tensor) -> Tensor:
+    def step_all(
+        self, states: Tensor, actions: Tensor, keep_prefix: bool = False
+    ) -> Tensor | tuple[Tensor, PrefixKV]:
         """Teacher forcing: states (B, t, S) s_1..s_t, actions (B, t[, A]) -> (B, t, S), where
-        row k is ŝ_{k+1} predicted from (s_1..s_k, a_1..a_k)."""
-        w = self.predictor(self.geometry.logmap0(states), actions)
+        row k is ŝ_{k+1} predicted from (s_1..s_k, a_1..a_k); with ``keep_prefix`` also the
+        pass's keys and values, for :meth:`branch_steps`."""
+        out = self.predictor(self.geometry.logmap0(states), actions, keep_prefix=keep_prefix)
+        if keep_prefix:
+            w, prefix = out
+            return self.next_state(states, w), prefix
+        return self.next_state(states, out)
+
+    def branch_steps(self, states: Tensor, actions: Tensor, prefix: PrefixKV) -> Tensor:
+        """Second steps off a teacher-forced pass over s_1..s_t (``prefix`` from
+        ``step_all(..., keep_prefix=True)``): states (B, k, S) points, actions (B, k[, A]),
+        k <= t -> (B, k, S), row j = P([s_1..s_{j+1}, states[:, j]], [a_1..a_{j+1},
+        actions[:, j]]) (0-based j): what ``step_all`` on that sequence gives at its last
+        row, at the cost of one step (``ACPredictor.branch``)."""
+        w = self.predictor.branch(self.geometry.logmap0(states), actions, prefix)
         return self.next_state(states, w)
 
     def rollout(self, s1: Tensor, actions: Tensor) -> Tensor:

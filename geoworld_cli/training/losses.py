@@ -223,26 +223,35 @@ def teacher_forcing_loss(model, states, actions, targets, mask=None) -> Tensor:
     return masked_mean(model.geometry.dist(preds, targets), mask)
 
 
-def rollout_loss(model, states, actions, targets, mask=None, steps: int = 2, first=None) -> Tensor:
+def rollout_loss(
+    model, states, actions, targets, mask=None, steps: int = 2, first=None, prefix=None
+) -> Tensor:
     """L_rollout of V-JEPA 2-AC (``auto_steps`` = ``steps``), from s_1 of each episode.
 
     z = [ŝ_2, ..., ŝ_{steps+1}], where ŝ_2 is the teacher-forced prediction (pass it as
     ``first`` (B, S) when already computed; it is not detached) and each later prediction
     comes from running the predictor on [s_1, ŝ_2, ...] — predictions fed back as state tokens.
-    Returns mean_k d(z_k, s̄_{k+1}) over real steps; shapes as :func:`teacher_forcing_loss`.
+    ``prefix``: the keys and values of the teacher-forced pass over ``states`` and ``actions``
+    (``step_all(..., keep_prefix=True)``, the pass ``first`` came from); then ŝ_3 is one
+    branch step off it (``WorldModel.branch_steps``) instead of a pass over [s_1, ŝ_2], equal
+    to float rounding. Returns mean_k d(z_k, s̄_{k+1}) over real steps; shapes as
+    :func:`teacher_forcing_loss`.
     """
     n = min(steps, states.shape[1])
     if first is None:
         first = model.step_all(states[:, :1], actions[:, :1])[:, 0]
     seq = [states[:, 0], first]
     for k in range(1, n):
+        if k == 1 and prefix is not None:
+            seq.append(model.branch_steps(first[:, None], actions[:, 1:2], prefix)[:, 0])
+            continue
         seq.append(model.step_all(torch.stack(seq, dim=1), actions[:, : k + 1])[:, -1])
     z = torch.stack(seq[1:], dim=1)  # (B, n, S)
     m = None if mask is None else mask[:, :n]
     return masked_mean(model.geometry.dist(z, targets[:, :n]), m)
 
 
-def paper_rollout_loss(model, states, actions, targets, preds, mask=None) -> Tensor:
+def paper_rollout_loss(model, states, actions, targets, preds, mask=None, prefix=None) -> Tensor:
     """The paper's rollout term (Eq. 8): the 2-step prediction from every t, summed over t.
 
     For t = 1..L-1: ŝ_{t+2} = P([s_1..s_t, ŝ_{t+1}], a_1..a_{t+1}) with ŝ_{t+1} the
@@ -251,17 +260,24 @@ def paper_rollout_loss(model, states, actions, targets, preds, mask=None) -> Ten
     pass: sequence t holds ŝ_{t+1} in place of s_{t+1}, and the block-causal mask keeps the
     output at slot t+1 from seeing the later (true) states. Shapes as
     :func:`teacher_forcing_loss`, preds (B, L, S) ŝ_2..ŝ_{L+1}; 0 when L < 2.
+    ``prefix``: the keys and values of the teacher-forced pass that gave ``preds``
+    (``step_all(..., keep_prefix=True)``); then each sequence's last step is one branch step
+    off it (``WorldModel.branch_steps``: L - 1 steps instead of L - 1 passes of L steps),
+    equal to float rounding.
     """
     b, n, s = states.shape
     if n < 2:
         return states.new_zeros(())
     k = n - 1
-    seqs = states[None].repeat(k, 1, 1, 1)  # (k, B, L, S): sequence t-1 for t = 1..L-1
-    idx = torch.arange(k, device=states.device)
-    seqs[idx, :, idx + 1] = preds[:, :k].transpose(0, 1)
-    acts = actions[None].expand(k, *actions.shape).reshape(k * b, *actions.shape[1:])
-    out = model.step_all(seqs.reshape(k * b, n, s), acts).view(k, b, n, s)
-    z = out[idx, :, idx + 1].transpose(0, 1)  # (B, L-1, S): ŝ_3..ŝ_{L+1}
+    if prefix is not None:
+        z = model.branch_steps(preds[:, :k], actions[:, 1:], prefix)  # (B, L-1, S): ŝ_3..
+    else:
+        seqs = states[None].repeat(k, 1, 1, 1)  # (k, B, L, S): sequence t-1 for t = 1..L-1
+        idx = torch.arange(k, device=states.device)
+        seqs[idx, :, idx + 1] = preds[:, :k].transpose(0, 1)
+        acts = actions[None].expand(k, *actions.shape).reshape(k * b, *actions.shape[1:])
+        out = model.step_all(seqs.reshape(k * b, n, s), acts).view(k, b, n, s)
+        z = out[idx, :, idx + 1].transpose(0, 1)  # (B, L-1, S): ŝ_3..ŝ_{L+1}
     d = model.geometry.dist(z, targets[:, 1:])
     m = torch.ones_like(d, dtype=torch.bool) if mask is None else mask[:, 1:]
     return (d * m.to(d.dtype)).sum(1).mean()
@@ -297,12 +313,13 @@ def sft_terms(
     else:
         online, target_all = encode_batch(model, batch)
     states, targets = online[:, :-1], target_all[:, 1:]
-    preds = model.step_all(states, batch.actions)
+    preds, prefix = model.step_all(states, batch.actions, keep_prefix=True)
     l_tf = masked_mean(model.geometry.dist(preds, targets), batch.mask)
+    acts, mask = batch.actions, batch.mask
     if rollout_term == "paper":
-        l_ro = paper_rollout_loss(model, states, batch.actions, targets, preds, batch.mask)
+        l_ro = paper_rollout_loss(model, states, acts, targets, preds, mask, prefix=prefix)
     else:
-        l_ro = rollout_loss(model, states, batch.actions, targets, batch.mask, first=preds[:, 0])
+        l_ro = rollout_loss(model, states, acts, targets, mask, first=preds[:, 0], prefix=prefix)
     pred = lam * l_tf + (1 - lam) * l_ro
     extra, logs = anti_collapse_terms(model, preds, targets, batch.mask, online, target_all, reg)
     logs.update(tf=float(l_tf.detach()), rollout=float(l_ro.detach()))

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from geoworld_cli.geometry.base import _CLOSE_PAIRS_MAX, _asinh, _euclidean_cdist
+from geoworld_cli.geometry import base
+from geoworld_cli.geometry.base import _CLOSE_PAIRS_MAX, _Asinh, _asinh, _euclidean_cdist
+
+
+@pytest.fixture
+def mm_form(monkeypatch):
+    """Every problem through the matmul form (small ones go to torch.cdist otherwise)."""
+    monkeypatch.setattr(base, "_DIRECT_MAX", 0)
 
 
 def _rel_err(got: torch.Tensor, ref: torch.Tensor) -> float:
@@ -33,15 +40,39 @@ def test_asinh_matches_float64_over_the_whole_float32_range():
     assert torch.equal(torch.signbit(_asinh(-z32[:100])), torch.ones(100, dtype=torch.bool))
 
 
-def test_asinh_gradient_is_one_over_sqrt_one_plus_z_squared():
+@pytest.mark.parametrize("fn", [_asinh, _Asinh.apply], ids=["dispatch", "log1p-form"])
+def test_asinh_gradient_is_one_over_sqrt_one_plus_z_squared(fn):
     z = torch.tensor([-3e20, -40.0, -1.0, -1e-9, 0.0, 1e-9, 0.3, 2.0, 1e10], dtype=torch.float64)
     z.requires_grad_()
-    (g,) = torch.autograd.grad(_asinh(z).sum(), z)
+    (g,) = torch.autograd.grad(fn(z).sum(), z)
     ref = 1 / np.sqrt(1 + z.detach().numpy() ** 2)
     np.testing.assert_allclose(g.numpy(), ref, rtol=1e-14, atol=1e-300)
     w = torch.randn(12, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 3
-    assert torch.autograd.gradcheck(_asinh, (w.requires_grad_(),))
-    assert torch.autograd.gradgradcheck(_asinh, (w,))
+    assert torch.autograd.gradcheck(fn, (w.requires_grad_(),))
+    assert torch.autograd.gradgradcheck(fn, (w,))
+
+
+def test_small_problems_go_to_torch_and_large_ones_to_the_fast_forms(monkeypatch):
+    """Below the measured crossovers the one-op torch kernels are cheaper: same values."""
+    g = torch.Generator().manual_seed(8)
+    z = torch.randn(base._ASINH_TORCH_MAX, generator=g) * 5
+    assert torch.equal(_asinh(z), torch.asinh(z))
+    big = torch.randn(base._ASINH_TORCH_MAX + 1, generator=g) * 5
+    assert torch.equal(_asinh(big), _Asinh.apply(big))
+    calls = []
+    real = torch.cdist
+    monkeypatch.setattr(torch, "cdist", lambda *a, **k: calls.append(k) or real(*a, **k))
+    x, y = torch.randn(8, 9, 64, generator=g), torch.randn(8, 64, generator=g)
+    assert 8 * 9 * 8 * 64 <= base._DIRECT_MAX
+    assert torch.equal(
+        _euclidean_cdist(x, y), real(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+    )
+    assert calls == [{"compute_mode": "donot_use_mm_for_euclid_dist"}]
+    calls.clear()
+    x, y = torch.randn(100, 64, generator=g), torch.randn(90, 64, generator=g)
+    assert 100 * 90 * 64 > base._DIRECT_MAX
+    _euclidean_cdist(x, y)
+    assert calls == []  # the matmul form (no close pair between these clouds)
 
 
 def _clouds(dtype: torch.dtype):
@@ -63,7 +94,7 @@ def _clouds(dtype: torch.dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_cdist_is_as_accurate_as_the_direct_difference(dtype):
+def test_cdist_is_as_accurate_as_the_direct_difference(dtype, mm_form):
     for name, x, y in _clouds(dtype):
         ref = torch.cdist(x.double(), y.double(), compute_mode="donot_use_mm_for_euclid_dist")
         direct = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
@@ -74,7 +105,7 @@ def test_cdist_is_as_accurate_as_the_direct_difference(dtype):
         assert float(got[20, 20]) == 0.0, name
 
 
-def test_cdist_batched_broadcast_and_empty():
+def test_cdist_batched_broadcast_and_empty(mm_form):
     g = torch.Generator().manual_seed(4)
     x = torch.randn(3, 7, 5, generator=g, dtype=torch.float64)
     y = torch.randn(3, 6, 5, generator=g, dtype=torch.float64)
@@ -88,7 +119,7 @@ def test_cdist_batched_broadcast_and_empty():
     torch.testing.assert_close(_euclidean_cdist(one, y), ref_b, rtol=1e-12, atol=0)
 
 
-def test_cdist_of_mostly_close_pairs_computes_every_pair_directly(monkeypatch):
+def test_cdist_of_mostly_close_pairs_computes_every_pair_directly(monkeypatch, mm_form):
     """Two tight clusters: every pair inside a cluster cancels in the matmul form (half of
     all pairs, over the threshold), so the direct difference is used for all; exact either way."""
     g = torch.Generator().manual_seed(5)
@@ -109,7 +140,7 @@ def test_cdist_of_mostly_close_pairs_computes_every_pair_directly(monkeypatch):
     assert calls == []  # no close pair across the clusters: the matmul form alone
 
 
-def test_cdist_gradients_match_the_direct_form_including_close_and_coincident_pairs():
+def test_cdist_gradients_match_the_direct_form_including_close_and_coincident_pairs(mm_form):
     for _, x, y in _clouds(torch.float64)[:2]:
         x, y = x[:12].clone().requires_grad_(), y[:25].clone().requires_grad_()
         w = torch.randn(12, 25, dtype=torch.float64, generator=torch.Generator().manual_seed(6))

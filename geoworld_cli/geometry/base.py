@@ -79,15 +79,27 @@ class _Asinh(torch.autograd.Function):
         return grad * torch.rsqrt(1 + z * z)  # z² = inf past 1.8e19 in float32: 0, the limit
 
 
+#: Tensors of at most this many elements go to ``torch.asinh`` (one op: below about 8,000
+#: elements its per-element cost is less than the log1p form's dozen ops; measured on CPU).
+_ASINH_TORCH_MAX = 4096
+
+
 def _asinh(z: Tensor) -> Tensor:
     """asinh(z) as sign(z)·log1p(|z| + z²/(1 + sqrt(1 + z²))), derivative 1/sqrt(1 + z²): the
     float error of ``torch.asinh`` (≤ 1.2e-7 relative in float32 from 1e-30 to 1e37, tested)
     at a quarter of its CPU time (1.7 against 7.0 ms on 512 × 512 on one core, with the stages'
     allocator settings). |z| > 1e18 uses log(2|z|) (the next term, 1/(4z²), is below float64
-    rounding), so the overflow of z² there is never used."""
+    rounding), so the overflow of z² there is never used. Small tensors
+    (:data:`_ASINH_TORCH_MAX`) use ``torch.asinh`` itself (same error, fewer ops)."""
+    if z.numel() <= _ASINH_TORCH_MAX:
+        return torch.asinh(z)
     return _Asinh.apply(z)
 
 
+#: Problems of at most this many pair-coordinates (n·m·D over the batch) use ``torch.cdist``'s
+#: direct mode: below about 5e5 it is cheaper than the matmul form's dozen ops (measured on
+#: CPU, forward + backward, D = 64..1024).
+_DIRECT_MAX = 2**19
 #: Share of pairs recomputed exactly above which :func:`_euclidean_cdist` computes every
 #: pair directly instead (a batch of near-duplicates: the matmul form would not save time).
 _CLOSE_PAIRS_MAX = 0.25
@@ -105,7 +117,8 @@ def _euclidean_cdist(x: Tensor, y: Tensor) -> Tensor:
     cancels (|x - y|² < 0.1 (|x|² + |y|²)) is recomputed from its difference, so close pairs
     (positives, near-duplicates) are exact; when more than a quarter of the pairs are close
     the direct mode is used for all. Value and gradient are 0 at x == y (``_safe_sqrt``).
-    On CPU the direct mode is 4-5× slower (forward and backward) for the InfoNCE batches.
+    On CPU the direct mode is 4-5× slower (forward and backward) for the InfoNCE batches; it
+    is faster for small problems (n·m·D ≤ :data:`_DIRECT_MAX`), which use it.
     Runs in float32 or float64 with autocast off, as the geometry's other distances.
     """
     with _no_autocast():
@@ -116,7 +129,7 @@ def _cdist_mm(x: Tensor, y: Tensor) -> Tensor:
     n, m = x.shape[-2], y.shape[-2]
     batch = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
     x, y = x.expand(*batch, *x.shape[-2:]), y.expand(*batch, *y.shape[-2:])  # views
-    if n == 0 or m == 0 or x.shape[-1] == 0:
+    if n * m * x.shape[-1] * math.prod(batch) <= _DIRECT_MAX:  # small or empty
         return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
     mu = (x.sum(-2, keepdim=True) + y.sum(-2, keepdim=True)) / (n + m)
     xc, yc = x - mu, y - mu

@@ -1,10 +1,10 @@
 """The paper's method term by term (docs/REFERENCES.md §5): each literal term of ``--objective
 paper`` against a hand computation in float64, the deviations as named options, and the
-``stable`` objective byte-identical to what ``paper`` trained before issue 23.
+``stable`` objective training as ``paper`` did before issue 23 (float64, to 1e-9).
 
 Hand computations use an independent distance (the arcosh form of the Poincaré distance, where
 the code uses the asinh form) and explicit per-step loops over the predictor (prefix calls of
-``step_all``, where the code uses one batched pass).
+``step_all``, where the code branches off one teacher-forced pass).
 """
 
 from __future__ import annotations

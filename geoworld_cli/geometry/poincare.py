@@ -59,7 +59,8 @@ class PoincareBall(CurvedGeometry):
             x = _upcast(x)
             maxnorm = (1 - _BALL_EPS[x.dtype]) / self._c(x).sqrt()
             norm = _norm(x)
-            return torch.where(norm > maxnorm, x / norm * maxnorm, x)
+            # one pass over the D coordinates: the per-row factor first (1 inside the ball)
+            return x * torch.where(norm > maxnorm, maxnorm / norm, 1.0)
 
     def clip_tangent(self, v: Tensor) -> Tensor:
         """Scale tangent vectors so that sqrt(c)·|v| <= clip_r (no-op below it)."""
@@ -76,18 +77,16 @@ class PoincareBall(CurvedGeometry):
         """
         with _no_autocast():
             v = _upcast(v)
-            sc = self._c(v).sqrt()
-            n = _norm(v)
-            return self.project(torch.tanh(sc * n) * v / (sc * n))
+            scn = self._c(v).sqrt() * _norm(v)
+            return self.project(v * (torch.tanh(scn) / scn))
 
     def logmap0(self, y: Tensor) -> Tensor:
         """Logarithmic map at the origin (inverse of :meth:`expmap0`). (..., D) -> (..., D)."""
         with _no_autocast():
             y = _upcast(y)
-            sc = self._c(y).sqrt()
-            n = _norm(y)
-            z = (sc * n).clamp(max=1 - _BALL_EPS[y.dtype])
-            return torch.atanh(z) * y / (sc * n)
+            scn = self._c(y).sqrt() * _norm(y)
+            z = scn.clamp(max=1 - _BALL_EPS[y.dtype])
+            return y * (torch.atanh(z) / scn)
 
     def mobius_add(self, x: Tensor, y: Tensor) -> Tensor:
         """Möbius addition x ⊕ y over the last dim (broadcasting), projected into the ball."""
@@ -97,9 +96,11 @@ class PoincareBall(CurvedGeometry):
             xy = (x * y).sum(-1, keepdim=True)
             x2 = (x * x).sum(-1, keepdim=True)
             y2 = (y * y).sum(-1, keepdim=True)
-            num = (1 + 2 * c * xy + c * y2) * x + (1 - c * x2) * y
             den = (1 + 2 * c * xy + c * c * x2 * y2).clamp_min(_MIN_NORM)
-            return self.project(num / den)
+            # ((1 + 2c⟨x,y⟩ + c|y|²)·x + (1 - c|x|²)·y) / den, the per-row factors divided first
+            a = (1 + 2 * c * xy + c * y2) / den
+            b = (1 - c * x2) / den
+            return self.project(torch.addcmul(x * a, y, b))
 
     def lambda_x(self, x: Tensor) -> Tensor:
         """Conformal factor λ_x = 2/(1 - c|x|²), shape (..., 1)."""

@@ -77,8 +77,12 @@ class PoincareBall(CurvedGeometry):
         """
         with _no_autocast():
             v = _upcast(v)
-            scn = self._c(v).sqrt() * _norm(v)
-            return self.project(v * (torch.tanh(scn) / scn))
+            sc = self._c(v).sqrt()
+            n = _norm(v)
+            scn = sc * n
+            # |expmap0(v)| = tanh(√c|v|)/√c is known: project() folded in, without a second norm
+            maxnorm = (1 - _BALL_EPS[v.dtype]) / sc
+            return v * torch.minimum(torch.tanh(scn) / scn, maxnorm / n)
 
     def logmap0(self, y: Tensor) -> Tensor:
         """Logarithmic map at the origin (inverse of :meth:`expmap0`). (..., D) -> (..., D)."""

@@ -19,10 +19,10 @@ Two ways to run it, equal to float64 rounding (tested):
   last block computes its output for the state tokens only (the action tokens' last outputs
   are never read; their keys and values are still computed). With ``keep_prefix`` it also
   returns every block's keys and values (:class:`PrefixKV`).
-* :meth:`ACPredictor.branch` — the training rollouts' second steps: step j + 1 with a new
-  (predicted) state token, attending to the teacher-forced pass's keys and values of steps
-  0..j. Under the block-causal mask those are exactly what a pass over the sequence
-  [s_1..s_j, ŝ_{j+1}] would compute for its first j steps, so one branch step replaces that
+* :meth:`ACPredictor.branch` — the training rollouts' second steps: step j + 1 (0-based) with
+  a new (predicted) state token ŝ, attending to the teacher-forced pass's keys and values of
+  steps 0..j. Under the block-causal mask those are exactly what a pass over the sequence
+  [s_1..s_{j+1}, ŝ] would compute for its first j + 1 steps, so one branch step replaces that
   whole pass (tested against it in float64).
 * :meth:`ACPredictor.step` — one step with a :class:`KVCache`: only the two new tokens are
   computed, attending to the cached keys/values of all earlier steps (planning rollouts).

@@ -261,6 +261,30 @@ def test_branch_steps_equal_a_pass_over_each_branched_sequence(kw):
     assert (out2[:, 3:] - out[:, 3:]).abs().max() > 1e-6
 
 
+def test_branch_steps_cost_a_step_each_not_a_pass():
+    """The point of branching: k branch steps cost about one teacher-forced pass over k steps
+    (2 tokens each, attending to the prefix), not k passes over j + 2 steps (FLOPs counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = make_model(width=64, heads=4)
+    b, t = 4, 8
+    s = model.encode(features(b, t))
+    a = actions_for(model, b, t)
+    x = model.encode(features(b, t - 1, seed=5))
+    acts = actions_for(model, b, t - 1, seed=6)
+    _, prefix = model.step_all(s, a, keep_prefix=True)
+    with FlopCounterMode(display=False) as branched:
+        model.branch_steps(x, acts, prefix)
+    with FlopCounterMode(display=False) as passes:
+        for j in range(t - 1):
+            seq = torch.cat([s[:, : j + 1], x[:, j : j + 1]], 1)
+            model.step_all(seq, torch.cat([a[:, : j + 1], acts[:, j : j + 1]], 1))
+    with FlopCounterMode(display=False) as one_pass:
+        model.step_all(s[:, : t - 1], a[:, : t - 1])
+    assert branched.get_total_flops() <= 1.1 * one_pass.get_total_flops()
+    assert branched.get_total_flops() * 4 < passes.get_total_flops()
+
+
 def test_branch_steps_need_a_long_enough_prefix():
     model = make_model()
     s = model.encode(features(2, 3))

@@ -95,9 +95,8 @@ def draw(points: list[dict], out: Path, metric: str = "sr", title: str = "") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    series_count = len({p["series"] for p in points})
-    fig, ax = plt.subplots(figsize=(5.2, 3.6 + 0.18 * series_count))
     series = list(dict.fromkeys(p["series"] for p in points))
+    fig, ax = plt.subplots(figsize=(5.2, 3.6 + 0.18 * len(series)))
     width = max((p["relative_delta"] for p in points), default=1.0) or 1.0
     for k, name in enumerate(series):
         pts = sorted((p for p in points if p["series"] == name), key=lambda p: p["relative_delta"])

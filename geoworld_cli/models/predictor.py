@@ -64,6 +64,10 @@ def sinusoidal_positions(positions: Tensor, width: int) -> Tensor:
     return table
 
 
+#: The state tokens of the interleaved [a_1, s_1, a_2, s_2, ...] sequence: the only outputs read.
+_STATE_TOKENS = slice(1, None, 2)
+
+
 def branch_mask(branches: int, steps: int, device=None) -> Tensor:
     """(2·branches, 2·steps + 2·branches) bool mask of :meth:`ACPredictor.branch`: the two
     tokens of branch j (its step j + 1) see the prefix tokens of steps 0..j and each other."""
@@ -269,10 +273,10 @@ class ACPredictor(nn.Module):
         keys, values = [], []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x, k, v = block(x, mask=mask, rows=slice(1, None, 2) if i == last else None)
+            x, k, v = block(x, mask=mask, rows=_STATE_TOKENS if i == last else None)
             keys.append(k)
             values.append(v)
-        w = self._out(x if self.blocks else x[:, 1::2])
+        w = self._out(x)  # the last block returned the state tokens only
         return (w, PrefixKV(n // 2, keys, values)) if keep_prefix else w
 
     def branch(self, states: Tensor, actions: Tensor, prefix: PrefixKV) -> Tensor:
@@ -289,8 +293,8 @@ class ACPredictor(nn.Module):
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             past = (prefix.keys[i], prefix.values[i])
-            x, _, _ = block(x, mask=mask, past=past, rows=slice(1, None, 2) if i == last else None)
-        return self._out(x if self.blocks else x[:, 1::2])
+            x, _, _ = block(x, mask=mask, past=past, rows=_STATE_TOKENS if i == last else None)
+        return self._out(x)
 
     def new_cache(self) -> KVCache:
         """An empty cache for :meth:`step`."""

@@ -43,6 +43,29 @@ def test_atomic_path_keeps_previous_version_on_error(tmp_path: Path):
     assert sorted(q.name for q in tmp_path.iterdir()) == ["t.txt"]
 
 
+
+def test_ctrl_c_while_the_temp_file_is_made_leaves_nothing(tmp_path: Path, monkeypatch):
+    """The interrupt can land right after the temp file exists, before the writer starts
+    (seen once in tests/faults/test_extract_interrupt.py under load): no file may remain."""
+    import geoworld_cli.run.atomic as atomic
+
+    real_close, calls = os.close, []
+
+    def close_then_interrupt(fd):
+        real_close(fd)
+        calls.append(fd)
+        raise KeyboardInterrupt
+
+    p = tmp_path / "t.txt"
+    p.write_text("old")
+    monkeypatch.setattr(atomic.os, "close", close_then_interrupt)
+    with pytest.raises(KeyboardInterrupt), atomic_path(p) as tmp:
+        tmp.write_text("never reached")
+    monkeypatch.undo()
+    assert calls  # the interrupt came after the file was created
+    assert p.read_text() == "old"
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["t.txt"]
+
 def test_config_hash_is_order_independent_and_value_sensitive():
     assert config_hash({"a": 1, "b": 2}) == config_hash({"b": 2, "a": 1})
     assert config_hash(Cfg(3)) != config_hash(Cfg(4))

@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,10 +28,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the usual mode
+    tmp = _reserve(path)
     try:
         yield tmp
         # some writers (safetensors) replace the file: set the mode again on what they left
@@ -43,6 +40,23 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _reserve(path: Path) -> Path:
+    """Create ``.<name>.<random>.tmp`` next to ``path`` (mode 0666 less the umask) and return
+    it. The name is chosen before the file exists and the creation sits inside the cleanup,
+    so an interrupt at any moment (Ctrl-C lands between any two bytecodes) leaves no file."""
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    raise FileExistsError(f"no free temporary name next to {path}")  # pragma: no cover
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

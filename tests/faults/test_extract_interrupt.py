@@ -65,7 +65,8 @@ def test_ctrl_c_after_the_first_part_exits_130_and_resumes(probe, tmp_path: Path
     assert "Traceback" not in err, err[-2000:]
     said = [line for line in err.splitlines() if "interrupted" in line]
     assert said == ["interrupted; rerun the same command to resume"], err[-2000:]
-    assert not list(run.rglob("*.tmp")), "a half-written file of the interrupted extract remains"
+    left = sorted(str(p.relative_to(run)) for p in run.rglob("*.tmp"))
+    assert not left, f"half-written files of the interrupted extract remain: {left}"
     assert RunDir(run).record("extract")["status"] == "interrupted"
     kept = _parts(run)
     assert set(before) <= set(kept) and len(kept) < VIDEOS

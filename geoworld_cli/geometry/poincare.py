@@ -18,9 +18,12 @@ so that raw encoder features (|f| ~ 30) do not all land on the float32 boundary 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
+from geoworld_cli.geometry import ball_autograd as _fused
 from geoworld_cli.geometry.base import (
     _MIN_NORM,
     CurvedGeometry,
@@ -62,49 +65,39 @@ class PoincareBall(CurvedGeometry):
             # one pass over the D coordinates: the per-row factor first (1 inside the ball)
             return x * torch.where(norm > maxnorm, maxnorm / norm, 1.0)
 
+    def inverts_clipped(self, dtype: torch.dtype) -> bool:
+        """expmap0 caps at tanh(sqrt(c)|u|) = 1 - eps, beyond the clip when clip_r <
+        artanh(1 - eps) (3.106 in float32, 6.10 in float64; the default clip_r is 3)."""
+        return self.clip_r < math.atanh(1 - _BALL_EPS.get(dtype, _BALL_EPS[torch.float32]))
+
     def clip_tangent(self, v: Tensor) -> Tensor:
         """Scale tangent vectors so that sqrt(c)·|v| <= clip_r (no-op below it)."""
         with _no_autocast():
             v = _upcast(v)
-            sc = self._c(v).sqrt()
-            scale = (self.clip_r / (sc * v.norm(dim=-1, keepdim=True) + 1e-5)).clamp(max=1.0)
-            return v * scale
+            return _fused.clip_tangent(v, self._c(v), self.clip_r)
 
     def expmap0(self, v: Tensor) -> Tensor:
         """Exponential map at the origin: tanh(sqrt(c)|v|)·v/(sqrt(c)|v|). (..., D) -> (..., D).
 
-        With this (Ganea / geoopt) convention dist(0, expmap0(v)) = 2|v|.
+        With this (Ganea / geoopt) convention dist(0, expmap0(v)) = 2|v|. The result is capped
+        at the ball's radius (1 - eps)/sqrt(c) from its known norm tanh(sqrt(c)|v|)/sqrt(c)
+        (``project`` folded in, without a second norm).
         """
         with _no_autocast():
             v = _upcast(v)
-            sc = self._c(v).sqrt()
-            n = _norm(v)
-            scn = sc * n
-            # |expmap0(v)| = tanh(√c|v|)/√c is known: project() folded in, without a second norm
-            maxnorm = (1 - _BALL_EPS[v.dtype]) / sc
-            return v * torch.minimum(torch.tanh(scn) / scn, maxnorm / n)
+            return _fused.expmap0(v, self._c(v), _BALL_EPS[v.dtype], _MIN_NORM)
 
     def logmap0(self, y: Tensor) -> Tensor:
         """Logarithmic map at the origin (inverse of :meth:`expmap0`). (..., D) -> (..., D)."""
         with _no_autocast():
             y = _upcast(y)
-            scn = self._c(y).sqrt() * _norm(y)
-            z = scn.clamp(max=1 - _BALL_EPS[y.dtype])
-            return y * (torch.atanh(z) / scn)
+            return _fused.logmap0(y, self._c(y), _BALL_EPS[y.dtype], _MIN_NORM)
 
     def mobius_add(self, x: Tensor, y: Tensor) -> Tensor:
         """Möbius addition x ⊕ y over the last dim (broadcasting), projected into the ball."""
         with _no_autocast():
             x, y = _upcast_pair(x, y)
-            c = self._c(x)
-            xy = (x * y).sum(-1, keepdim=True)
-            x2 = (x * x).sum(-1, keepdim=True)
-            y2 = (y * y).sum(-1, keepdim=True)
-            den = (1 + 2 * c * xy + c * c * x2 * y2).clamp_min(_MIN_NORM)
-            # ((1 + 2c⟨x,y⟩ + c|y|²)·x + (1 - c|x|²)·y) / den, the per-row factors divided first
-            a = (1 + 2 * c * xy + c * y2) / den
-            b = (1 - c * x2) / den
-            return self.project(torch.addcmul(x * a, y, b))
+            return _fused.mobius_add(x, y, self._c(x), _BALL_EPS[x.dtype], _MIN_NORM)
 
     def lambda_x(self, x: Tensor) -> Tensor:
         """Conformal factor λ_x = 2/(1 - c|x|²), shape (..., 1)."""
@@ -161,13 +154,7 @@ class PoincareBall(CurvedGeometry):
         """
         with _no_autocast():
             x, y = _upcast_pair(x, y)
-            c = self._c(x)
-            sc = c.sqrt()
-            diff = x - y
-            num = _safe_sqrt((diff * diff).sum(-1))
-            cx = (1 - c * (x * x).sum(-1)).clamp_min(_MIN_NORM)
-            cy = (1 - c * (y * y).sum(-1)).clamp_min(_MIN_NORM)
-            return 2 / sc * _asinh(sc * num / (cx * cy).sqrt())
+            return _fused.dist(x, y, self._c(x), _MIN_NORM, _asinh)
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
         """Pairwise distances (..., n, D), (..., m, D) -> (..., n, m), never materialising n·m·D.

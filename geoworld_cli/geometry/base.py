@@ -209,6 +209,12 @@ class Geometry(nn.Module, ABC):
     def logmap0(self, x: Tensor) -> Tensor:
         """Points (..., n) -> origin coordinates (..., d); inverse of :meth:`expmap0`."""
 
+    def inverts_clipped(self, dtype: torch.dtype) -> bool:
+        """True when ``logmap0(expmap0(u)) = u`` in exact arithmetic for every output u of
+        :meth:`clip_tangent` in ``dtype`` (``expmap0`` caps nothing below the clip), so a caller
+        holding u may use it for the logmap0 of the point. False unless a geometry says so."""
+        return False
+
     @abstractmethod
     def transp0(self, x: Tensor, v: Tensor) -> Tensor:
         """Parallel transport of origin coordinates v (..., d) to a tangent vector at x

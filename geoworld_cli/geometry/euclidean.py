@@ -76,6 +76,9 @@ class Euclidean(Geometry):
     def clip_tangent(self, v: Tensor) -> Tensor:
         return v
 
+    def inverts_clipped(self, dtype: torch.dtype) -> bool:
+        return True  # expmap0 and logmap0 are the identity
+
     def expmap0(self, v: Tensor) -> Tensor:
         return v
 

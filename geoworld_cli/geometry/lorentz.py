@@ -113,6 +113,10 @@ class Lorentz(CurvedGeometry):
             return self.project(torch.cat([(1 + p2) / (c.sqrt() * den), 2 * p / den], dim=-1))
 
     # ------------------------------------------------------ origin coordinates
+    def inverts_clipped(self, dtype: torch.dtype) -> bool:
+        """expmap0 caps 2·sqrt(c)|u| at R_MAX, beyond the clip when 2·clip_r < R_MAX."""
+        return 2 * self.clip_r < R_MAX.get(dtype, R_MAX[torch.float32])
+
     def clip_tangent(self, v: Tensor) -> Tensor:
         """Scale origin coordinates so that sqrt(c)·|v| <= clip_r (no-op below it)."""
         with _no_autocast():

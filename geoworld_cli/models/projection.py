@@ -101,6 +101,16 @@ class HJEPAProjection(nn.Module):
         ambient coordinates on the hyperboloid)."""
         return self.geometry.expmap0(self.tangent(features))
 
+    def forward_with_tangent(self, features: Tensor) -> tuple[Tensor, Tensor | None]:
+        """-> (points as :meth:`forward`, their ``logmap0``): the clipped tangent vector
+        itself, which is the logmap0 of its exp₀ in exact arithmetic where the geometry's
+        expmap0 caps nothing below the clip (``Geometry.inverts_clipped``); None for the raw
+        projection (unclipped: the cap may bind) and where it does not invert."""
+        u = self.tangent(features)
+        points = self.geometry.expmap0(u)
+        exact = not self.raw and self.geometry.inverts_clipped(u.dtype)
+        return points, (u if exact else None)
+
     @torch.no_grad()
     def clamp_(self) -> None:
         """Keep log α <= 0 (α <= 1); call after each optimiser step."""

@@ -74,6 +74,34 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             return self.target_projection(features)
 
+    def encode_pair(self, features: Tensor, target_grad: bool = False) -> tuple[Tensor, Tensor]:
+        """(..., D) -> (online, target) states, as (``encode``, ``encode_target(grad=
+        target_grad)``). A fixed projection has no parameters, so its EMA copy is itself: the
+        target is then the online result (detached unless ``target_grad``), computed once."""
+        online, target, _ = self.encode_states(features, target_grad)
+        return online, target
+
+    def encode_states(
+        self, features: Tensor, target_grad: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`encode_pair` plus the online states' ``logmap0`` where the projection knows
+        it exactly (``HJEPAProjection.forward_with_tangent``; else None), for
+        :meth:`step_all`'s ``tangents``."""
+        online, tangent = self.projection.forward_with_tangent(features)
+        if self._target_is_online():
+            return online, (online if target_grad else online.detach()), tangent
+        return online, self.encode_target(features, grad=target_grad), tangent
+
+    def _target_is_online(self) -> bool:
+        p, t = self.projection, self.target_projection
+        return (
+            p.fixed
+            and t.fixed
+            and p.raw == t.raw
+            and p.scale == t.scale
+            and (torch.equal(p.log_alpha, t.log_alpha))
+        )
+
     # ------------------------------------------------------------- transition
     def next_state(self, states: Tensor, w: Tensor) -> Tensor:
         """Apply the head: current states (..., S) and head vectors (..., S) -> next states."""
@@ -84,12 +112,21 @@ class WorldModel(nn.Module):
         return g.step(states, w)
 
     def step_all(
-        self, states: Tensor, actions: Tensor, keep_prefix: bool = False
+        self,
+        states: Tensor,
+        actions: Tensor,
+        keep_prefix: bool = False,
+        tangents: Tensor | None = None,
     ) -> Tensor | tuple[Tensor, PrefixKV]:
         """Teacher forcing: states (B, t, S) s_1..s_t, actions (B, t[, A]) -> (B, t, S), where
         row k is ŝ_{k+1} predicted from (s_1..s_k, a_1..a_k); with ``keep_prefix`` also the
-        pass's keys and values, for :meth:`branch_steps`."""
-        out = self.predictor(self.geometry.logmap0(states), actions, keep_prefix=keep_prefix)
+        pass's keys and values, for :meth:`branch_steps`. ``tangents`` (B, t, S): the
+        states' logmap0 when the caller has it exactly (:meth:`encode_states`); the predictor
+        then reads it instead of recomputing it (with a fixed projection it carries no
+        gradient, so the pass skips the state encoder's input gradient)."""
+        if tangents is None:
+            tangents = self.geometry.logmap0(states)
+        out = self.predictor(tangents, actions, keep_prefix=keep_prefix)
         if keep_prefix:
             w, prefix = out
             return self.next_state(states, w), prefix

@@ -212,7 +212,7 @@ def encode_batch(model, batch: Batch) -> tuple[Tensor, Tensor]:
     """-> (online (B, L+1, S) encodings of x_1..x_{L+1}, EMA targets (B, L+1, S) of the same).
 
     The predictor's inputs are ``online[:, :-1]`` and its targets ``targets[:, 1:]``."""
-    return model.encode(batch.features), model.encode_target(batch.features)
+    return model.encode_pair(batch.features)
 
 
 # ------------------------------------------------------------------------------- SFT
@@ -307,13 +307,10 @@ def sft_terms(
             f"invalid rollout_term = {rollout_term!r}: expected 'paper' or 'averaged'"
         )
     reg = reg or AntiCollapse()
-    if target_grad:
-        online = model.encode(batch.features)
-        target_all = model.encode_target(batch.features, grad=True)
-    else:
-        online, target_all = encode_batch(model, batch)
+    online, target_all, tangents = model.encode_states(batch.features, target_grad)
     states, targets = online[:, :-1], target_all[:, 1:]
-    preds, prefix = model.step_all(states, batch.actions, keep_prefix=True)
+    tangents = None if tangents is None else tangents[:, :-1]
+    preds, prefix = model.step_all(states, batch.actions, keep_prefix=True, tangents=tangents)
     l_tf = masked_mean(model.geometry.dist(preds, targets), batch.mask)
     acts, mask = batch.actions, batch.mask
     if rollout_term == "paper":
@@ -437,7 +434,7 @@ def grl_terms(
     pred = l_geo + beta * l_tri
     online = target_all = None
     if features is not None:
-        online, target_all = model.encode(features), model.encode_target(features)
+        online, target_all = model.encode_pair(features)
     extra, logs = anti_collapse_terms(model, preds, targets, mask, online, target_all, reg)
     if negatives > 0 and negative_weight > 0:
         from geoworld_cli.training.sequence_contrast import contrast_to_last_target

@@ -43,7 +43,6 @@ def test_atomic_path_keeps_previous_version_on_error(tmp_path: Path):
     assert sorted(q.name for q in tmp_path.iterdir()) == ["t.txt"]
 
 
-
 def test_ctrl_c_while_the_temp_file_is_made_leaves_nothing(tmp_path: Path, monkeypatch):
     """The interrupt can land right after the temp file exists, before the writer starts
     (seen once in tests/faults/test_extract_interrupt.py under load): no file may remain."""
@@ -65,6 +64,7 @@ def test_ctrl_c_while_the_temp_file_is_made_leaves_nothing(tmp_path: Path, monke
     assert calls  # the interrupt came after the file was created
     assert p.read_text() == "old"
     assert sorted(q.name for q in tmp_path.iterdir()) == ["t.txt"]
+
 
 def test_config_hash_is_order_independent_and_value_sensitive():
     assert config_hash({"a": 1, "b": 2}) == config_hash({"b": 2, "a": 1})

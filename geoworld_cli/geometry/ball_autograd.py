@@ -74,7 +74,7 @@ def _expmap0_parts(v: Tensor, c: Tensor, eps: float, min_norm: float):
     t = torch.tanh(scn)
     ratio, cap = t / scn, maxnorm / n
     f = torch.minimum(ratio, cap)
-    return v * f, (v, c, sc, raw, n, scn, t, f, cap < ratio)
+    return v * f, (v, c, sc, raw, n, scn, t, f, ratio, cap)
 
 
 def _logmap0_parts(y: Tensor, c: Tensor, eps: float, min_norm: float):
@@ -149,7 +149,8 @@ class Expmap0(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, g: Tensor):
-        v, c, sc, raw, n, scn, t, f, capped = ctx.saved_tensors
+        v, c, sc, raw, n, scn, t, f, ratio, cap = ctx.saved_tensors
+        capped = cap < ratio  # torch.minimum took the cap
         s = _dot(g, v)  # d loss / d f, per row
         h = _tanh_ratio_grad(scn, t)
         df_dn = torch.where(capped, -f / n, h * sc)

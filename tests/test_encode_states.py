@@ -14,34 +14,18 @@ import math
 
 import pytest
 import torch
+from test_losses import D, K, make_model
 
 from geoworld_cli.geometry import Euclidean, PoincareBall
 from geoworld_cli.geometry.lorentz import Lorentz
-from geoworld_cli.models import WorldModel, preset_config
+from geoworld_cli.models import WorldModel
 from geoworld_cli.training import objectives as obj
 from geoworld_cli.training.anticollapse import AntiCollapse
 from geoworld_cli.training.losses import Batch, sft_loss
 
-D, K = 12, 5
-
 
 def _model(objective: str, geometry: str) -> WorldModel:
-    torch.manual_seed(0)
-    cfg = preset_config(
-        "tiny",
-        geometry=geometry,
-        feature_dim=D,
-        num_actions=K,
-        depth=2,
-        width=16,
-        heads=2,
-        max_steps=8,
-        **obj.model_overrides(objective, D),
-    )
-    model = WorldModel(cfg).double()
-    with torch.no_grad():
-        model.predictor.head.weight.normal_(0, 0.5)
-    return model
+    return make_model(geometry, **obj.model_overrides(objective, D))
 
 
 def _batch(scale: float) -> Batch:
@@ -85,7 +69,10 @@ def test_sft_step_equals_the_recomputing_path(objective, geometry, scale):
             other = a if b is None else b
             assert other is None or float(other.abs().max()) < 1e-10
             continue
-        assert float((a - b).abs().max()) <= 1e-9 * max(1.0, float(b.abs().max()))
+        # 1e-7: on the hyperboloid, raw features (|f| ~ 3) give x_0 ~ 500, and the curvature's
+        # gradient sums terms that cancel by that much; one graph for both uses of the states
+        # adds them in another order (float64 rounding: 2e-8 relative at worst here)
+        assert float((a - b).abs().max()) <= 1e-7 * max(1.0, float(b.abs().max()))
 
 
 def test_fixed_projection_target_is_the_online_result():

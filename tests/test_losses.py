@@ -39,18 +39,22 @@ def num(t) -> float:
 NO_REG = AntiCollapse(predictive_weight=0.0, instance_weight=0.0, variance_weight=0.0)
 
 
-def make_model(geometry: str = "hyperbolic", seed: int = 0) -> WorldModel:
+def make_model(geometry: str = "hyperbolic", seed: int = 0, **overrides) -> WorldModel:
+    """A small float64 model (state_dim 6 unless ``overrides`` set it) with a random head."""
     torch.manual_seed(seed)
     cfg = preset_config(
         "tiny",
-        geometry=geometry,
-        feature_dim=D,
-        num_actions=K,
-        state_dim=6,
-        depth=2,
-        width=16,
-        heads=2,
-        max_steps=8,
+        **{
+            "geometry": geometry,
+            "feature_dim": D,
+            "num_actions": K,
+            "state_dim": 6,
+            "depth": 2,
+            "width": 16,
+            "heads": 2,
+            "max_steps": 8,
+            **overrides,
+        },
     )
     model = WorldModel(cfg).double()
     with torch.no_grad():

@@ -136,6 +136,22 @@ def _dist_parts(x: Tensor, y: Tensor, c: Tensor, min_norm: float, asinh):
 # ------------------------------------------------------------------ autograd Functions
 
 
+def _radial_backward(ctx, g, x, c, sc, raw, n, f, capped, d_ratio):
+    """Backward of x·f for expmap0 and logmap0: f = ratio(√c n) on free rows, K/(√c n) on
+    capped rows (K a constant), n = max(|x|, min_norm) (raw = |x|); d_ratio = ratio'(√c n).
+    -> gradients of (x, c, and the two float arguments)."""
+    s = _dot(g, x)  # d loss / d f, per row
+    gx = gc = None
+    if ctx.needs_input_grad[0]:
+        df_dn = torch.where(capped, -f / n, d_ratio * sc)
+        # d n / d x = x/|x| where the norm is not clamped, else 0
+        gx = torch.addcmul(g * f, x, torch.where(raw >= n, df_dn * s / n, 0.0))
+    if ctx.needs_input_grad[1]:
+        df_dc = torch.where(capped, -f / (2 * c), d_ratio * n / (2 * sc))
+        gc = (s * df_dc).sum()
+    return gx, gc, None, None
+
+
 class Expmap0(torch.autograd.Function):
     """expmap0(v) = v·min(tanh(√c n)/(√c n), maxnorm/n), n = max(|v|, min_norm),
     maxnorm = (1 - eps)/√c. Inputs: v (..., D), c (), eps, min_norm (floats)."""
@@ -151,18 +167,7 @@ class Expmap0(torch.autograd.Function):
     def backward(ctx, g: Tensor):
         v, c, sc, raw, n, scn, t, f, ratio, cap = ctx.saved_tensors
         capped = cap < ratio  # torch.minimum took the cap
-        s = _dot(g, v)  # d loss / d f, per row
-        h = _tanh_ratio_grad(scn, t)
-        df_dn = torch.where(capped, -f / n, h * sc)
-        gv = gc = None
-        if ctx.needs_input_grad[0]:
-            # n = max(|v|, min_norm): d n / d v = v/|v| where not clamped, else 0
-            k = torch.where(raw >= n, df_dn * s / n, 0.0)
-            gv = torch.addcmul(g * f, v, k)
-        if ctx.needs_input_grad[1]:
-            df_dc = torch.where(capped, -f / (2 * c), h * n / (2 * sc))
-            gc = (s * df_dc).sum()
-        return gv, gc, None, None
+        return _radial_backward(ctx, g, v, c, sc, raw, n, f, capped, _tanh_ratio_grad(scn, t))
 
 
 class Logmap0(torch.autograd.Function):
@@ -178,19 +183,8 @@ class Logmap0(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g: Tensor):
         y, c, sc, raw, n, scn, z, a, f = ctx.saved_tensors
-        s = _dot(g, y)
-        clamped = scn > z
-        k_prime = _atanh_ratio_grad(z, a)
-        # f = k(√c n) unclamped; f = artanh(1 - eps)/(√c n) clamped
-        df_dn = torch.where(clamped, -f / n, k_prime * sc)
-        gy = gc = None
-        if ctx.needs_input_grad[0]:
-            k = torch.where(raw >= n, df_dn * s / n, 0.0)
-            gy = torch.addcmul(g * f, y, k)
-        if ctx.needs_input_grad[1]:
-            df_dc = torch.where(clamped, -f / (2 * c), k_prime * n / (2 * sc))
-            gc = (s * df_dc).sum()
-        return gy, gc, None, None
+        clamped = scn > z  # f = artanh(1 - eps)/(√c n) there
+        return _radial_backward(ctx, g, y, c, sc, raw, n, f, clamped, _atanh_ratio_grad(z, a))
 
 
 class ClipTangent(torch.autograd.Function):

@@ -93,13 +93,15 @@ class WorldModel(nn.Module):
         return online, self.encode_target(features, grad=target_grad), tangent
 
     def _target_is_online(self) -> bool:
+        """Both projections fixed, with the same options and α: the EMA copy computes exactly
+        what the online projection does (they share the geometry)."""
         p, t = self.projection, self.target_projection
         return (
             p.fixed
             and t.fixed
             and p.raw == t.raw
             and p.scale == t.scale
-            and (torch.equal(p.log_alpha, t.log_alpha))
+            and torch.equal(p.log_alpha, t.log_alpha)
         )
 
     # ------------------------------------------------------------- transition

@@ -137,6 +137,25 @@ def test_parallel_other_falls_back_to_random_direction():
         tangent_frame(geo, s, s.clone(), [])
 
 
+def test_a_frame_too_far_out_says_where_the_state_is_and_what_to_do():
+    """On the hyperboloid, states 60 from the origin (x_0 ~ 1e13) lose their tangent
+    directions to float64 rounding: the error names the distance and the scaled projection
+    (what a raw projection of unnormalised features under the paper objective gives);
+    10 from the origin the frame is found and its message would not mention it."""
+    from geoworld_cli.geometry.lorentz import Lorentz
+
+    geo = Lorentz(c=0.9)
+    torch.manual_seed(0)
+    v = torch.randn(4, 16, dtype=torch.float64)
+    v = v / v.norm(dim=-1, keepdim=True)
+    near = geo.expmap0(v * 5.0)  # d(o, x) = 2|v| = 10
+    frame = tangent_frame(geo, near[0], near[1], [(near[2], near[3])])
+    assert frame.u2_source == 0
+    far = geo.expmap0(v * 30.0)  # d(o, x) = 60
+    with pytest.raises(ValueError, match=r"distance 60 from the origin.*--projection scaled"):
+        tangent_frame(geo, far[0], far[1], [(far[2], far[3])])
+
+
 def test_one_step_landscape_closed_form():
     geo = Euclidean("l2")
     shifts = torch.tensor([[0.0, 0.0, 0.0], [0.3, -0.2, 0.5]], dtype=torch.float64)

@@ -364,15 +364,26 @@ def test_lorentz_end_to_end_synth_sft_grl_plan_evaluate_landscape(tmp_path):
     run = RunDir(tmp_path / "run")
     run_extract(run, ecfg)
     common = dict(max_steps=3, batch_size=8, log_every=1, device="cpu")
-    run_sft(run, SFTConfig(geometry="lorentz", preset="tiny", **common))
+    # the paper objective with the scaled projection (the hierarchy study's): the raw one puts
+    # every state at the hyperboloid's cap (x_0 ~ cosh(40)), where no float64 landscape frame
+    # exists (tests/test_landscape.py: the error says so)
+    sft = SFTConfig(geometry="lorentz", preset="tiny", projection="scaled", **common)
+    run_sft(run, sft)
     run_grl(run, GRLConfig(horizon=3, **common))
     model = load_world_model(run.path("grl", "model.safetensors"))
     assert model.config.geometry == "lorentz" and isinstance(model.geometry, Lorentz)
     c = float(model.geometry.c.detach())
-    x = model.encode(torch.randn(5, model.config.feature_dim)).detach().double()
+    d = model.config.feature_dim
+    x = model.encode(torch.randn(5, d)).detach().double()
     assert x.shape[-1] == model.config.state_dim + 1
+    # raw features (|f| ~ sqrt(D)) land far out under the paper objective (x_0 ~ cosh(40)),
+    # where <x, x>_L cancels at x_0²·1e-7: check x_0 = sqrt(1/c + |x_s|²) to float32 rounding
     torch.testing.assert_close(
-        ref_inner(x, x), torch.full((5,), -1 / c, dtype=F64), atol=1e-4, rtol=0
+        x[:, 0], (1 / c + x[:, 1:].square().sum(-1)).sqrt(), rtol=1e-6, atol=0
+    )
+    near = model.encode(torch.randn(5, d) / d).detach().double()  # |f| ~ D^-1/2
+    torch.testing.assert_close(
+        ref_inner(near, near), torch.full((5,), -1 / c, dtype=F64), atol=1e-4, rtol=0
     )
 
     cfg = PlanConfig(

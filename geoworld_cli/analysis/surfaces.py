@@ -78,7 +78,10 @@ def tangent_frame(
     length = geometry.norm_tangent(s, raw)
     goal_distance = float(length)
     if not goal_distance > tol:
-        raise ValueError(f"the goal coincides with the reference state (d = {goal_distance:.3g})")
+        raise ValueError(
+            f"the goal coincides with the reference state (d = {goal_distance:.3g}"
+            f"{_how_far(geometry, s)})"
+        )
     u1 = raw / length
     for j, (start_j, goal_j) in enumerate(others):
         w = geometry.logmap(s, goal_j) - geometry.logmap(s, start_j)
@@ -91,7 +94,28 @@ def tangent_frame(
         u2 = _orthonormal(geometry, s, w, u1, tol)
         if u2 is not None:
             return TangentFrame(u1, u2, goal_distance, "random")
-    raise ValueError("could not find a second direction (the latent space is 1-dimensional?)")
+    raise ValueError(
+        "could not find a second direction (the latent space is 1-dimensional?"
+        f"{_how_far(geometry, s)})"
+    )
+
+
+#: Beyond this distance from the origin a state's tangent vectors are lost to float64
+#: cancellation (the hyperboloid's x_0 ~ e^d/2, the ball's 1 - |x|² ~ e^-d).
+_FAR = 20.0
+
+
+def _how_far(geometry, s: Tensor) -> str:
+    """The reference state's distance from the origin, and what to do when it is too far."""
+    d0 = float(geometry.dist0(s))
+    if not d0 > _FAR:
+        return ""
+    return (
+        f"; the reference state lies at distance {d0:.3g} from the origin, where float64 "
+        "rounding erases its tangent directions: a raw projection of unnormalised features "
+        "(--objective paper) puts states at the geometry's cap; --projection scaled keeps "
+        "them near the origin"
+    )
 
 
 def _orthonormal(geometry, s: Tensor, w: Tensor, u1: Tensor, tol: float) -> Tensor | None:

@@ -231,7 +231,7 @@ class MobiusAdd(torch.autograd.Function):
         x, y, c, xy, x2, y2, den_raw, den, a, b, u, un, outside, p = ctx.saved_tensors
         gc = None
         # project: out = u·p, p = maxnorm/|u| on the rows outside (|u| >= min_norm there)
-        if g.is_cuda or bool(outside.any()):  # CPU: skip the pass when no row was outside
+        if g.device.type != "cpu" or bool(outside.any()):  # CPU: skip it when none was outside
             gu_dot = _dot(g, u)
             gu = torch.addcmul(g * p, u, torch.where(outside, -p * gu_dot / (un * un), 0.0))
             gc_proj = torch.where(outside, gu_dot * (-p / (2 * c)), 0.0)
@@ -311,11 +311,12 @@ def logmap0(y: Tensor, c: Tensor, eps: float, min_norm: float) -> Tensor:
 
 def clip_tangent(v: Tensor, c: Tensor, clip_r: float) -> Tensor:
     """v itself where no row needs clipping (the same values, and no gradient path to c, whose
-    gradient there is 0); else v·scale. Checking costs one synchronisation on an accelerator."""
+    gradient there is 0); else v·scale. The check runs on the CPU only (on an accelerator it
+    would synchronise every call; there v·scale is returned, the same values)."""
     with torch.no_grad():
         parts = _clip_scale(v, c, clip_r)
     scale = parts[3]
-    if not bool((scale < 1).any()):
+    if v.device.type == "cpu" and not bool((scale < 1).any()):
         return v
     if _tracks(v, c):
         return ClipTangent.apply(v, c, *parts)

@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from geoworld_cli.geometry import ball_autograd as F
-from geoworld_cli.geometry.base import _asinh
 from geoworld_cli.geometry.poincare import PoincareBall
 
 EPS = {torch.float32: 4e-3, torch.float64: 1e-5}
@@ -48,14 +47,14 @@ def _cases(dtype):
             "dist",
             F.dist,
             F._dist_parts,
-            lambda v, w, c: (_points(v, c), _points(w, c), c, MIN, _asinh),
+            lambda v, w, c: (_points(v, c), _points(w, c), c, MIN),
             3,
         ),
         (
             "dist, broadcast",
             F.dist,
             F._dist_parts,
-            lambda v, w, c: (_points(v[:1], c), _points(w, c), c, MIN, _asinh),
+            lambda v, w, c: (_points(v[:1], c), _points(w, c), c, MIN),
             3,
         ),
     ]
@@ -99,8 +98,8 @@ def test_dist_at_equal_points_has_zero_finite_gradient():
     x = _points(torch.randn(5, 16, dtype=torch.float64) * 0.2, c)
     y = x.clone()
     y[1:] = _points(torch.randn(4, 16, dtype=torch.float64) * 0.2, c)
-    out, grads, g = _grads(F.dist, (x, y, c, MIN, _asinh), 3)
-    ref_out, ref_grads, _ = _grads(F._dist_parts, (x, y, c, MIN, _asinh), 3, g)
+    out, grads, g = _grads(F.dist, (x, y, c, MIN), 3)
+    ref_out, ref_grads, _ = _grads(F._dist_parts, (x, y, c, MIN), 3, g)
     assert out[0] == 0
     for a, b in zip(grads, ref_grads, strict=True):
         assert torch.isfinite(a).all()
@@ -113,7 +112,7 @@ def test_clip_tangent(scale):
     c = torch.tensor(0.9, dtype=torch.float64, requires_grad=True)
     v = (torch.randn(8, 16, dtype=torch.float64) * scale).requires_grad_(True)
     out = F.clip_tangent(v, c, 3.0)
-    ref = F._clip_tangent_parts(v, c, 3.0)[0]
+    ref = v * (3.0 / (c.sqrt() * v.norm(dim=-1, keepdim=True) + 1e-5)).clamp(max=1.0)  # plain
     assert torch.equal(out, ref)
     g = torch.randn_like(out)
     if scale < 1:  # no row clipped: the input itself, no gradient path to c
@@ -141,7 +140,7 @@ def test_gradcheck_numerically():
         (lambda v, c: F.Expmap0.apply(v, c, e, MIN), (v, c)),
         (lambda x, c: F.Logmap0.apply(x, c, e, MIN), (x, c)),
         (lambda x, y, c: F.MobiusAdd.apply(x, y, c, e, MIN), (x, y, c)),
-        (lambda x, y, c: F.Dist.apply(x, y, c, MIN, torch.asinh), (x, y, c)),
+        (lambda x, y, c: F.Dist.apply(x, y, c, MIN), (x, y, c)),
         (lambda v, c: F.clip_tangent(v, c, 3.0), (big, c)),
     ]
     for fn, inputs in checks:

@@ -24,6 +24,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from geoworld_cli.geometry.base import _asinh, _safe_sqrt
+
 #: Below this √c·|v| (per dtype) the derivatives of tanh(z)/z and artanh(z)/z come from their
 #: series (four terms: truncation below 1e-8 relative at 0.1, 1e-16 at 0.01): the closed forms
 #: cancel there (two terms of size 1/z whose difference is of size z).
@@ -96,15 +98,8 @@ def _clip_scale(v: Tensor, c: Tensor, clip_r: float) -> tuple[Tensor, Tensor, Te
     return sc, n, den, (clip_r / den).clamp(max=1.0)
 
 
-def _clip_tangent_parts(v: Tensor, c: Tensor, clip_r: float):
-    sc, n, den, scale = _clip_scale(v, c, clip_r)
-    return v * scale, (v, c, sc, n, den, scale)
-
-
 def _mobius_add_parts(x: Tensor, y: Tensor, c: Tensor, eps: float, min_norm: float):
-    xy = (x * y).sum(-1, keepdim=True)
-    x2 = (x * x).sum(-1, keepdim=True)
-    y2 = (y * y).sum(-1, keepdim=True)
+    xy, x2, y2 = _dot(x, y), _dot(x, x), _dot(y, y)
     den_raw = 1 + 2 * c * xy + c * c * x2 * y2
     den = den_raw.clamp_min(min_norm)
     # ((1 + 2c<x,y> + c|y|²)·x + (1 - c|x|²)·y) / den, the per-row factors divided first
@@ -119,17 +114,16 @@ def _mobius_add_parts(x: Tensor, y: Tensor, c: Tensor, eps: float, min_norm: flo
     return u * p, (x, y, c, xy, x2, y2, den_raw, den, a, b, u, un, outside, p)
 
 
-def _dist_parts(x: Tensor, y: Tensor, c: Tensor, min_norm: float, asinh):
+def _dist_parts(x: Tensor, y: Tensor, c: Tensor, min_norm: float):
     sc = c.sqrt()
     diff = x - y
-    sq = (diff * diff).sum(-1)
-    num = torch.where(sq == 0, torch.zeros_like(sq), torch.where(sq == 0, 1.0, sq).sqrt())
+    num = _safe_sqrt((diff * diff).sum(-1))
     x2, y2 = (x * x).sum(-1), (y * y).sum(-1)
     cx_raw, cy_raw = 1 - c * x2, 1 - c * y2
     cx, cy = cx_raw.clamp_min(min_norm), cy_raw.clamp_min(min_norm)
     root = (cx * cy).sqrt()
     z = sc * num / root
-    out = 2 / sc * asinh(z)
+    out = 2 / sc * _asinh(z)
     return out, (x, y, diff, c, sc, num, x2, y2, cx_raw, cy_raw, cx, cy, root, z, out)
 
 
@@ -262,8 +256,8 @@ class Dist(torch.autograd.Function):
     cx = max(1 - c|x|², min_norm), cy likewise. x, y broadcast; -> (...)."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, y: Tensor, c: Tensor, min_norm: float, asinh) -> Tensor:
-        out, saved = _dist_parts(x, y, c, min_norm, asinh)
+    def forward(ctx, x: Tensor, y: Tensor, c: Tensor, min_norm: float) -> Tensor:
+        out, saved = _dist_parts(x, y, c, min_norm)
         ctx.save_for_backward(*saved)
         return out
 
@@ -287,7 +281,7 @@ class Dist(torch.autograd.Function):
             d_sc = (-g * out + g_z * z) / sc
             row = d_sc / (2 * sc) - g_cx * x2 - g_cy * y2
             gc = row.sum()
-        return gx, gy, gc, None, None
+        return gx, gy, gc, None
 
 
 # ------------------------------------------------------------------ entry points
@@ -329,7 +323,7 @@ def mobius_add(x: Tensor, y: Tensor, c: Tensor, eps: float, min_norm: float) -> 
     return _mobius_add_parts(x, y, c, eps, min_norm)[0]
 
 
-def dist(x: Tensor, y: Tensor, c: Tensor, min_norm: float, asinh) -> Tensor:
+def dist(x: Tensor, y: Tensor, c: Tensor, min_norm: float) -> Tensor:
     if _tracks(x, y, c):
-        return Dist.apply(x, y, c, min_norm, asinh)
-    return _dist_parts(x, y, c, min_norm, asinh)[0]
+        return Dist.apply(x, y, c, min_norm)
+    return _dist_parts(x, y, c, min_norm)[0]

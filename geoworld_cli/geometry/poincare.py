@@ -154,7 +154,7 @@ class PoincareBall(CurvedGeometry):
         """
         with _no_autocast():
             x, y = _upcast_pair(x, y)
-            return _fused.dist(x, y, self._c(x), _MIN_NORM, _asinh)
+            return _fused.dist(x, y, self._c(x), _MIN_NORM)
 
     def cdist(self, x: Tensor, y: Tensor) -> Tensor:
         """Pairwise distances (..., n, D), (..., m, D) -> (..., n, m), never materialising n·m·D.

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The powered geometry × hierarchy comparison of docs/RESULTS.md ("Geometry across hierarchy
 # levels"): per level a world with 450 test videos, 3 seeds per geometry of SFT (stable
-# objective, tiny model) planned once on test, the model-free rows and the ceiling, one
-# evaluate per level (paired intervals, "SR ±" and episodes for ±1) and the figure.
+# objective, tiny model; optionally GRL after it) planned once on test, the model-free rows
+# and the ceiling, one evaluate per level (paired intervals, "SR ±" and episodes for ±1) and
+# the figure.
 #
 #   pipelines/hierarchy_powered.sh OUT [LEVELS] [SEEDS] [GEOMETRIES]
 #   pipelines/hierarchy_powered.sh runs/hierarchy "0 1 2" "0 1 2" "hyperbolic euclidean"
@@ -11,8 +12,10 @@
 # task), SFT_STEPS (400), CEM ("128 16 4"), JOBS (2 models trained at once, one torch thread
 # each), SFT_ARGS (the objective and its options, default "--objective stable"; e.g.
 # "--objective paper --projection scaled" into another OUT whose L<level>/{data,base} link to
-# this one's); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON (for the
-# plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
+# this one's), GRL_ARGS (when set, e.g. "--objective paper", each model is also refined by
+# `geoworld grl` at its defaults plus these options and its grl checkpoint planned the same
+# way; unset: SFT only); GEOWORLD (the command, default `python -m geoworld_cli`) and PYTHON
+# (for the plot). Every stage resumes: rerunning skips what is done. Writes OUT/L<level>/{data,base,
 # <geometry>-s<seed>}, OUT/eval-L<level>/results.{md,json} and OUT/sr_vs_delta.png.
 set -euo pipefail
 out=${1:?usage: hierarchy_powered.sh OUT [LEVELS] [SEEDS] [GEOMETRIES]}
@@ -21,6 +24,8 @@ seeds=${3:-0 1 2}
 geometries=${4:-hyperbolic euclidean}
 PRESET=${PRESET:-demo} VIDEOS=${VIDEOS:-150} SFT_STEPS=${SFT_STEPS:-400}
 read -r -a sft_args <<< "${SFT_ARGS:---objective stable}"
+grl=${GRL_ARGS+yes}
+read -r -a grl_args <<< "${GRL_ARGS:-}"
 read -r samples elites iterations <<< "${CEM:-128 16 4}"
 JOBS=${JOBS:-2}
 G=(${GEOWORLD:-python -m geoworld_cli})
@@ -40,6 +45,11 @@ model() {  # level geometry seed
   "${G[@]}" --quiet sft --run "$run" --from "$out/L$1/base" --geometry "$2" --preset tiny \
     --max-steps "$SFT_STEPS" --batch-size 64 --seed "$3" "${sft_args[@]}" --no-progress
   "${G[@]}" --quiet plan --run "$run" --from "$out/L$1/base" --checkpoint sft -T 3 -T 4 \
+    --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
+  [ -n "$grl" ] || return 0
+  "${G[@]}" --quiet grl --run "$run" --from "$out/L$1/base" --seed "$3" "${grl_args[@]}" \
+    --no-progress
+  "${G[@]}" --quiet plan --run "$run" --from "$out/L$1/base" --checkpoint grl -T 3 -T 4 \
     --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
 }
 running=0

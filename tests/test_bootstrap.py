@@ -150,6 +150,31 @@ def test_seeds_are_aggregated_and_hyperbolic_minus_euclidean_is_compared(tmp_pat
     assert "| GeoWorld SFT | 2 | 60.00 ± 56.57 |" in md
 
 
+def test_an_sft_grl_row_pairs_with_the_sft_row_it_continues(tmp_path):
+    """SFT+GRL records a grl seed that the SFT row lacks; the rows still pair seed by seed on
+    the seeds both record (sft, plan), so the comparison has per-seed differences and the
+    seed-level interval, as GeoWorld − Euclidean of the same seeds does."""
+    runs = []
+    for seed in (0, 1, 2):
+        hyp = _model_run(tmp_path, f"hyp-s{seed}", "hyperbolic", seed)
+        execute_stage(hyp, "grl", {"seed": seed, "beta": 0.1}, {}, lambda ctx: {})
+        write_plan(hyp, "cem", "sft", 3, _flip(CASE, seed % 2))  # SR 20, 0, 20
+        write_plan(hyp, "cem", "grl", 3, _flip(_perfect(CASE), seed))  # SR 100, 80, 60
+        euc = _model_run(tmp_path, f"euc-s{seed}", "euclidean", seed)
+        write_plan(euc, "cem", "sft", 3, _flip(CASE, 1))  # SR 0
+        runs += [hyp, euc]
+    report = build_report(runs, resamples=500, compare=[("GeoWorld SFT+GRL", "GeoWorld SFT")])
+    grl = {r["label"]: r for r in report["rows"]}["GeoWorld SFT+GRL"]
+    assert [s["grl.seed"] for s in grl["seed_values"]] == [0, 1, 2]
+    comps = {(c["a"], c["b"]): c["metrics"]["sr"] for c in report["comparisons"]}
+    sr = comps[("GeoWorld SFT+GRL", "GeoWorld SFT")]
+    assert sr["per_seed"]["values"] == pytest.approx([80.0, 80.0, 40.0])  # paired by seed
+    assert sr["seed_level"]["seeds"] == 3
+    assert sr["seed_level"]["diff"] == pytest.approx(np.mean([80.0, 80.0, 40.0]))
+    hyp_euc = comps[("GeoWorld SFT", "Euclidean SFT")]
+    assert hyp_euc["per_seed"]["values"] == pytest.approx([20.0, 0.0, 20.0])
+
+
 def test_cli_evaluate_out_settings_column_and_compare(tmp_path):
     runs = []
     for lam, k in ((0.25, 0), (0.75, 1)):

@@ -133,8 +133,16 @@ def default_pairs(groups: list[Group]) -> list[tuple[Group, Group]]:
     return pairs
 
 
-def _training_seeds(g: Group) -> list[Any]:
-    return [tuple(sorted(s.items())) for s in g.seeds]
+def _training_seeds(a: Group, b: Group) -> tuple[list[Any], list[Any]]:
+    """Each member's seeds, as the pairing of A's and B's members reads them: on the seed
+    fields both rows record (an SFT row has no ``grl.seed``, so its SFT+GRL continuation pairs
+    with it by the SFT and plan seeds), where that still tells every member of each row apart;
+    else on all of each row's fields (which pairs nothing when the rows record different ones)."""
+    common = set.intersection(*(set(s) for s in (*a.seeds, *b.seeds)))
+    on = [[tuple((k, s[k]) for k in sorted(common)) for s in g.seeds] for g in (a, b)]
+    if common and all(len(set(x)) == len(x) for x in on):
+        return on[0], on[1]
+    return [tuple(sorted(s.items())) for s in a.seeds], [tuple(sorted(s.items())) for s in b.seeds]
 
 
 def compare_groups(
@@ -145,9 +153,7 @@ def compare_groups(
     for h in sorted(set(a.horizons) & set(b.horizons)):
         ta = [cached_plans(m.plan_sets[h], cache) for m in a.members]
         tb = [cached_plans(m.plan_sets[h], cache) for m in b.members]
-        res = compare_tables(
-            ta, tb, miou, macc, batch_size, _training_seeds(a), _training_seeds(b), **kw
-        )
+        res = compare_tables(ta, tb, miou, macc, batch_size, *_training_seeds(a, b), **kw)
         out.append({"a": a.label, "b": b.label, "horizon": h, **res})
     return out
 

@@ -40,17 +40,19 @@ for L in $levels; do
     --method sequence --method oracle --oracle-ties prior --no-progress
 done
 
+plans() {  # run level seed checkpoint: the test plans of one model checkpoint
+  "${G[@]}" --quiet plan --run "$1" --from "$out/L$2/base" --checkpoint "$4" -T 3 -T 4 \
+    --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
+}
 model() {  # level geometry seed
   local run="$out/L$1/$2-s$3"
   "${G[@]}" --quiet sft --run "$run" --from "$out/L$1/base" --geometry "$2" --preset tiny \
     --max-steps "$SFT_STEPS" --batch-size 64 --seed "$3" "${sft_args[@]}" --no-progress
-  "${G[@]}" --quiet plan --run "$run" --from "$out/L$1/base" --checkpoint sft -T 3 -T 4 \
-    --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
+  plans "$run" "$1" "$3" sft
   [ -n "$grl" ] || return 0
   "${G[@]}" --quiet grl --run "$run" --from "$out/L$1/base" --seed "$3" "${grl_args[@]}" \
     --no-progress
-  "${G[@]}" --quiet plan --run "$run" --from "$out/L$1/base" --checkpoint grl -T 3 -T 4 \
-    --samples "$samples" --elites "$elites" --iterations "$iterations" --seed "$3" --no-progress
+  plans "$run" "$1" "$3" grl
 }
 running=0
 for s in $seeds; do for L in $levels; do for g in $geometries; do

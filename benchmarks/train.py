@@ -4,7 +4,7 @@ Prints one JSON object on stdout (no assertions on time). Run:
 
     .venv/bin/python benchmarks/train.py [--presets tiny,small,base] [--batch 8] [--steps 8]
         [--feature-dim 1024] [--actions 105] [--iters 10] [--device cpu] [--threads N]
-        [--objectives anticollapse,stable,paper]
+        [--objectives anticollapse,stable,paper] [--floors] [--baseline SRC --rounds 3]
 
 One training step = ``sft_loss`` of the objective + backward + AdamW (``fused=True``) +
 ``clamp_`` + ``update_target`` on a batch of ``batch`` episodes × ``steps`` steps
@@ -30,6 +30,18 @@ as ``geoworld sft --objective`` does (``training/objectives.py``):
 - ``objective``: the objective the step ran (one result per preset and objective).
 - ``peak_rss_mib``: the peak resident memory of a fresh process that ran only that preset
   (each preset runs in its own subprocess); on CUDA also ``peak_cuda_mib`` (allocator peak).
+- ``--floors``: what the step's own operations cost without the code around them. One step's
+  ATen operations (forward, backward, optimiser; nested ones once, as the dispatcher sees them)
+  are recorded with copies of their inputs and replayed back to back (``ms_aten_replay``: no
+  Python model code, no autograd engine, no allocation of the graph), and the matmul and
+  attention operations alone (``ms_matmul_replay``: the floor if every other operation were
+  fused away for free, at the step's own matrix shapes). ``aten_ops_per_step`` and
+  ``matmul_ops_per_step`` count them; ``max_speedup_same_ops`` = ms_per_step / ms_aten_replay
+  bounds what removing Python and autograd overhead can give with the same operations, and
+  ``max_speedup_fused`` = ms_per_step / ms_matmul_replay what any fusion can. With
+  ``--baseline`` both bounds are also given against the baseline's median step
+  (``speedup_bound_vs_baseline``). Holds one step's operation inputs in memory (tens of MB for
+  tiny at batch 8, GBs for base at large batches).
 - ``--baseline SRC`` (a checkout of an earlier release, e.g. ``git worktree add /tmp/base
   <commit>``): each preset also runs with that checkout's ``geoworld_cli`` and glibc's default
   allocator (how it ran), alternating with the current code (which applies
@@ -98,6 +110,94 @@ def objective_setup(objective: str, feature_dim: int) -> tuple[dict, object, dic
     preset_options = getattr(objectives, "PRESET_OPTIONS", {}).get(name, {})
     options = {k: v for k, v in preset_options.items() if k in ("rollout_term", "target_grad")}
     return overrides, AntiCollapse(**objectives.PRESET_WEIGHTS[name]), options
+
+
+#: ATen operations that are matrix products or attention (what ``ms_matmul_replay`` keeps).
+MATMUL_OPS = frozenset(
+    {
+        "mm",
+        "addmm",
+        "bmm",
+        "baddbmm",
+        "_scaled_dot_product_flash_attention_for_cpu",
+        "_scaled_dot_product_flash_attention_for_cpu_backward",
+        "_scaled_dot_product_flash_attention",
+        "_scaled_dot_product_flash_attention_backward",
+        "_scaled_dot_product_efficient_attention",
+        "_scaled_dot_product_efficient_attention_backward",
+        "_scaled_dot_product_cudnn_attention",
+        "_scaled_dot_product_cudnn_attention_backward",
+    }
+)
+#: Profiler bookkeeping (``record_function`` in the optimiser): not replayed.
+_SKIPPED_OPS = frozenset(
+    {"_record_function_enter", "_record_function_enter_new", "_record_function_exit"}
+)
+
+
+def record_ops(fn) -> list[tuple]:
+    """The ATen operations ``fn()`` dispatches, each as (name, op, args, kwargs) with copies of
+    its tensor inputs taken when it ran (one copy per tensor and version, so a tensor read by
+    many operations is copied once)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_map
+
+    copies: dict[tuple[int, int], torch.Tensor] = {}
+    keep: list[torch.Tensor] = []  # the originals stay alive, so their ids stay unique
+
+    def copy(x):
+        if not isinstance(x, torch.Tensor):
+            return x
+        key = (id(x), x._version)
+        if key not in copies:
+            copies[key] = x.detach().clone()
+            keep.append(x)
+        return copies[key]
+
+    calls: list[tuple] = []
+
+    class Recorder(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            name = func.overloadpacket.__name__
+            if name not in _SKIPPED_OPS:
+                calls.append((name, func, tree_map(copy, args), tree_map(copy, kwargs)))
+            return func(*args, **kwargs)
+
+    with Recorder():
+        fn()
+    return calls
+
+
+def replay_ms(calls: list[tuple], device: torch.device, iters: int) -> float:
+    """Median wall time (ms) of running ``calls`` back to back, ``iters`` times."""
+    times = []
+    with torch.no_grad():
+        for _ in range(iters + 1):  # the first pass warms the allocator
+            _sync(device)
+            t0 = time.perf_counter()
+            for _, func, a, k in calls:
+                func(*a, **k)
+            _sync(device)
+            times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times[1:])
+
+
+def step_floors(step, device: torch.device, iters: int, ms_per_step: float) -> dict:
+    """``--floors``: one step's ATen operations replayed, all and matmuls only (see the module
+    docstring)."""
+    calls = record_ops(step)
+    matmuls = [c for c in calls if c[0] in MATMUL_OPS]
+    all_ms = replay_ms(calls, device, iters)
+    mm_ms = replay_ms(matmuls, device, iters)
+    return {
+        "aten_ops_per_step": len(calls),
+        "matmul_ops_per_step": len(matmuls),
+        "ms_aten_replay": all_ms,
+        "ms_matmul_replay": mm_ms,
+        "max_speedup_same_ops": ms_per_step / all_ms,
+        "max_speedup_fused": ms_per_step / mm_ms,
+    }
 
 
 def bench_preset(args: argparse.Namespace, preset: str, objective: str) -> dict:
@@ -172,6 +272,8 @@ def bench_preset(args: argparse.Namespace, preset: str, objective: str) -> dict:
     }
     if device.type == "cuda":
         out["peak_cuda_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
+    if getattr(args, "floors", False):
+        out.update(step_floors(step, device, args.iters, out["ms_per_step"]))
     return out
 
 
@@ -192,6 +294,11 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=10, help="timed steps (median reported)")
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument(
+        "--floors",
+        action="store_true",
+        help="also replay one step's ATen operations, all and matmuls only (lower bounds)",
+    )
     ap.add_argument("--baseline", default=None, help="an earlier checkout to compare with")
     ap.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -249,6 +356,13 @@ def main() -> None:
         base_med = statistics.median(base["rounds_ms_per_step"])
         res["baseline"] = {"source": args.baseline, **base}
         res["speedup_vs_baseline"] = base_med / cur_med
+        if args.floors:  # what the current operations allow against the baseline's step
+            res["speedup_bound_vs_baseline"] = {
+                "same_ops": base_med
+                / statistics.median(x["ms_aten_replay"] for x in runs["current"]),
+                "fused": base_med
+                / statistics.median(x["ms_matmul_replay"] for x in runs["current"]),
+            }
         presets.append(res)
     name = str(device) if device.type != "cuda" else f"cuda ({torch.cuda.get_device_name()})"
     result = {

@@ -33,15 +33,17 @@ as ``geoworld sft --objective`` does (``training/objectives.py``):
 - ``--floors``: what the step's own operations cost without the code around them. One step's
   ATen operations (forward, backward, optimiser; nested ones once, as the dispatcher sees them)
   are recorded with copies of their inputs and replayed back to back (``ms_aten_replay``: no
-  Python model code, no autograd engine, no allocation of the graph), and the matmul and
-  attention operations alone (``ms_matmul_replay``: the floor if every other operation were
-  fused away for free, at the step's own matrix shapes). ``aten_ops_per_step`` and
+  Python model code, no autograd engine, no graph to build), and the matmul and attention
+  operations alone (``ms_matmul_replay``: the floor if every other operation were fused away
+  for free, at the step's own matrix shapes). ``aten_ops_per_step`` and
   ``matmul_ops_per_step`` count them; ``max_speedup_same_ops`` = ms_per_step / ms_aten_replay
-  bounds what removing Python and autograd overhead can give with the same operations, and
+  estimates what removing Python and autograd overhead can give with the same operations, and
   ``max_speedup_fused`` = ms_per_step / ms_matmul_replay what any fusion can. With
-  ``--baseline`` both bounds are also given against the baseline's median step
-  (``speedup_bound_vs_baseline``). Holds one step's operation inputs in memory (tens of MB for
-  tiny at batch 8, GBs for base at large batches).
+  ``--baseline`` both are also given against the baseline's median step
+  (``speedup_bound_vs_baseline``). Estimates, not strict bounds: the replay keeps every
+  operation's inputs resident, so where they outgrow the cache (large batches) it runs slower
+  than the step (``max_speedup_same_ops`` < 1). Holds one step's operation inputs in memory
+  (tens of MB for tiny at batch 8, GBs for base at large batches).
 - ``--baseline SRC`` (a checkout of an earlier release, e.g. ``git worktree add /tmp/base
   <commit>``): each preset also runs with that checkout's ``geoworld_cli`` and glibc's default
   allocator (how it ran), alternating with the current code (which applies

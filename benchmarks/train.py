@@ -274,7 +274,7 @@ def bench_preset(args: argparse.Namespace, preset: str, objective: str) -> dict:
     }
     if device.type == "cuda":
         out["peak_cuda_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
-    if getattr(args, "floors", False):
+    if args.floors:
         out.update(step_floors(step, device, args.iters, out["ms_per_step"]))
     return out
 
@@ -299,7 +299,7 @@ def main() -> None:
     ap.add_argument(
         "--floors",
         action="store_true",
-        help="also replay one step's ATen operations, all and matmuls only (lower bounds)",
+        help="also replay one step's ATen operations, all and matmuls only (estimated floors)",
     )
     ap.add_argument("--baseline", default=None, help="an earlier checkout to compare with")
     ap.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
